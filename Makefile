@@ -1,0 +1,45 @@
+# Two commands on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+# torch is installed first, pinned, so pip takes the CPU build on this machine's disk
+# instead of downloading a CUDA build of several GB; the package metadata keeps a range.
+TORCH  := torch==2.13.0
+
+.PHONY: demo test test-slow lint bench clean
+
+$(VENV)/.base:
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q $(TORCH)
+	touch $@
+
+$(VENV)/.installed: $(VENV)/.base pyproject.toml
+	$(PY) -m pip install -q -e .
+	touch $@
+
+$(VENV)/.installed-dev: $(VENV)/.base pyproject.toml
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $@ $(VENV)/.installed
+
+$(VENV)/.installed-bench: $(VENV)/.installed-dev
+	$(PY) -m pip install -q -e '.[dev,bench]'
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/rlf demo
+
+lint: $(VENV)/.installed-dev
+	$(VENV)/bin/ruff check src tests benchmarks
+
+test: lint
+	$(PY) -m pytest -q -n 2
+
+test-slow: $(VENV)/.installed-dev
+	$(PY) -m pytest -q -n 2 -m slow
+
+bench: $(VENV)/.installed-bench
+	$(PY) benchmarks/mdp_solvers.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

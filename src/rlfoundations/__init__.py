@@ -1,0 +1,30 @@
+"""rlfoundations: the foundations of reinforcement learning, exact and sampled.
+
+Two halves that meet in the middle:
+
+* ``rlfoundations.mdp``: tabular MDPs (S, A, P, R, gamma), Bellman equations, policy
+  evaluation, value iteration and policy iteration, solved exactly.
+* ``rlfoundations.train``: policy-gradient methods (REINFORCE, A2C, PPO) on Gymnasium
+  environments, with run directories, evaluation and plots.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("rlfoundations")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0"
+
+
+def train(algo: str = "reinforce", **settings):
+    """Train ``algo`` ("reinforce", "a2c" or "ppo") and return its summary dict.
+
+    Mirrors ``rlf train ALGO``: keyword arguments are the command's settings, e.g.
+    ``train("reinforce", env="CartPole-v1", seed=0, episodes=200)``.
+    """
+    from rlfoundations.trainer import train as _train
+
+    return _train(algo, **settings)
+
+
+__all__ = ["__version__", "train"]

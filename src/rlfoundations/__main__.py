@@ -1,0 +1,5 @@
+import sys
+
+from rlfoundations.cli import main
+
+sys.exit(main())

@@ -1,0 +1,73 @@
+"""The ``rlf`` command line.
+
+A small dispatcher picks the command from the first words of argv; each command parses
+its own options with tyro from a typed settings dataclass, whose field docstrings are
+its ``--help``. Bad input (ValueError, TypeError, FileNotFoundError) becomes one line on
+stderr and exit code 2, with no traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+# command words -> ("module:function", one-line help). Each function takes (argv, prog)
+# and returns an exit code. Modules are imported lazily so `rlf mdp ...` never pays for torch.
+COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
+    ("mdp", "list"): ("rlfoundations.cli.mdp:list_main", "list the built-in tabular MDPs"),
+    ("mdp", "solve"): (
+        "rlfoundations.cli.mdp:solve_main",
+        "solve or evaluate a tabular MDP (built-in name or JSON file)",
+    ),
+    ("train", "reinforce"): ("rlfoundations.cli.train:reinforce_main", "train REINFORCE"),
+    ("train", "a2c"): ("rlfoundations.cli.train:a2c_main", "train advantage actor-critic"),
+    ("train", "ppo"): ("rlfoundations.cli.train:ppo_main", "train PPO"),
+    ("eval",): ("rlfoundations.cli.evaluate:main", "evaluate a saved run (and record a GIF)"),
+    ("plot",): ("rlfoundations.cli.plot:main", "overlay the learning curves of runs"),
+    ("demo",): ("rlfoundations.cli.demo:main", "the main job: train CartPole until solved"),
+}
+
+USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError)
+
+
+def _usage(prefix: tuple[str, ...] = ()) -> str:
+    lines = ["usage: rlf COMMAND [OPTIONS]   (rlf COMMAND --help for its options)", ""]
+    for words, (_, text) in COMMANDS.items():
+        if words[: len(prefix)] == prefix:
+            lines.append(f"  rlf {' '.join(words):<16} {text}")
+    return "\n".join(lines)
+
+
+def _resolve(target: str) -> Callable[[list[str], str], int]:
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    for n in (2, 1):
+        words = tuple(args[:n])
+        if words in COMMANDS:
+            func = _resolve(COMMANDS[words][0])
+            try:
+                return int(func(args[n:], "rlf " + " ".join(words)) or 0)
+            except USER_ERRORS as exc:
+                print(f"rlf: error: {exc}", file=sys.stderr)
+                return 2
+            except KeyboardInterrupt:
+                print("rlf: interrupted", file=sys.stderr)
+                return 130
+    prefix = tuple(args[:1])
+    known = any(w[:1] == prefix for w in COMMANDS)
+    what = " ".join(args[:2]) if known else args[0]
+    print(f"rlf: error: unknown command {what!r}\n\n{_usage(prefix if known else ())}",
+          file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
