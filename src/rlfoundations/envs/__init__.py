@@ -1,0 +1,79 @@
+"""Batched environments: ``make_env(env_id, num_envs, seed)``.
+
+Which implementation runs, fastest first (measured on this project's 2-core machine,
+random actions, see benchmarks/env_throughput.py):
+
+* a native numpy batch where one exists: Gymnasium's ``CartPoleVectorEnv`` (registered as
+  CartPole-v1's ``vector_entry_point``), and this package's ``PendulumVectorEnv``;
+* ``SerialVectorEnv`` (a lean loop over ``gym.make`` envs) otherwise, and for fewer than
+  ``NATIVE_MIN_ENVS`` envs: a native batch pays 20 to 45 us of numpy overhead per step
+  call, several times one CartPole step (6.5 us).
+
+Every one of them follows Gymnasium 1.x's NEXT_STEP autoreset: the step after an episode
+ends returns the reset observation with reward 0 and belongs to no episode; the rollout
+marks such steps invalid (``rlfoundations.rollout``).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from rlfoundations.envs.serial import SerialVectorEnv
+
+NATIVE_MIN_ENVS = 4
+
+
+def _native(env_id: str):
+    if env_id == "Pendulum-v1":
+        from rlfoundations.envs.pendulum import PendulumVectorEnv
+
+        return PendulumVectorEnv
+    return None
+
+
+def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
+    """The registered spec of ``env_id``; Gymnasium's error plus a hint when unknown."""
+    try:
+        return gym.spec(env_id)
+    except gym.error.Error as exc:
+        raise ValueError(
+            f"unknown environment {env_id!r}: {exc}. Try CartPole-v1 or Pendulum-v1; "
+            "`python -c \"import gymnasium; gymnasium.pprint_registry()\"` lists them all"
+        ) from None
+
+
+def make_env(env_id: str, num_envs: int = 1, seed: int | None = None,
+             native: bool | None = None, **kwargs) -> VectorEnv:
+    """``num_envs`` copies of ``env_id`` as one Gymnasium vector env, seeded from ``seed``.
+
+    ``native`` forces (True) or forbids (False) the numpy-batched implementation; None picks
+    it when available and ``num_envs >= NATIVE_MIN_ENVS``. The envs are not reset here:
+    the rollout's first ``reset(seed=seed)`` seeds them (a SyncVectorEnv gives env i seed + i).
+    """
+    if int(num_envs) < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    spec = check_env_id(env_id)
+    num_envs = int(num_envs)
+    use_native = num_envs >= NATIVE_MIN_ENVS if native is None else native
+    envs: VectorEnv | None = None
+    if use_native:
+        cls = _native(env_id)
+        if cls is not None:
+            envs = cls(num_envs=num_envs, **kwargs)
+        elif spec.vector_entry_point is not None:
+            envs = gym.make_vec(env_id, num_envs, vectorization_mode="vector_entry_point",
+                                **kwargs)
+        elif native:
+            raise ValueError(f"{env_id} has no native batched implementation")
+    if envs is None:
+        def thunk():
+            return gym.make(env_id, disable_env_checker=True, **kwargs)
+
+        envs = SerialVectorEnv([thunk] * num_envs)
+    if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
+        raise ValueError(f"{env_id}: expected NEXT_STEP autoreset, got "
+                         f"{envs.metadata['autoreset_mode']}")
+    if seed is not None:
+        envs.action_space.seed(int(seed))
+    return envs

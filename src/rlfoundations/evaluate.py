@@ -1,0 +1,55 @@
+"""Evaluation of a policy: deterministic episodes on their own seeded envs, and GIFs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from rlfoundations.envs import make_env
+from rlfoundations.nn import NumpyActor, Policy
+from rlfoundations.rollout import Collector
+from rlfoundations.runs import atomic_write
+
+
+class Evaluator:
+    """``episodes`` episodes at once, one per env, with the deterministic policy (argmax,
+    or the Gaussian mean). The envs are seeded once (``seed``), so successive evaluations
+    see fresh start states from one reproducible stream."""
+
+    def __init__(self, policy: Policy, env_id: str, episodes: int = 20, seed: int = 10_000):
+        self.envs = make_env(env_id, episodes, seed)
+        actor = NumpyActor(policy, np.random.default_rng(seed), self.envs.single_action_space)
+        self.collector = Collector(self.envs, actor, seed)
+
+    def __call__(self) -> np.ndarray:
+        """The returns of one evaluation, (episodes,)."""
+        return np.asarray(self.collector.episodes(deterministic=True).episode_returns)
+
+    def close(self) -> None:
+        self.envs.close()
+
+
+def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
+               max_frames: int = 1000, fps: int = 30) -> tuple[Path, float]:
+    """One deterministic episode rendered to an animated GIF; returns (path, its return)."""
+    import gymnasium as gym
+    import imageio.v3 as iio
+
+    env = gym.make(env_id, render_mode="rgb_array")
+    actor = NumpyActor(policy, np.random.default_rng(seed), env.action_space)
+    obs, _ = env.reset(seed=seed)
+    frames, total = [env.render()], 0.0
+    for _ in range(max_frames):
+        _, env_action = actor.act(np.asarray(obs, dtype=np.float32)[None], deterministic=True)
+        obs, reward, terminated, truncated, _ = env.step(env_action[0])
+        total += float(reward)
+        frames.append(env.render())
+        if terminated or truncated:
+            break
+    env.close()
+    path = Path(path)
+    data = iio.imwrite("<bytes>", np.stack(frames[::2]), extension=".gif",
+                       duration=int(2000 / fps), loop=0)
+    atomic_write(path, data)
+    return path, total

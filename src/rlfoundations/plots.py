@@ -1,0 +1,62 @@
+"""Learning curves: raw episode returns and their moving average (the lesson's plot)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rlfoundations.runs import atomic_write  # noqa: E402
+
+
+def moving_average(x, window: int = 50) -> np.ndarray:
+    """m_i = mean(x[max(0, i - window + 1) : i + 1]): the trailing average, defined from i = 0."""
+    x = np.asarray(x, dtype=np.float64)
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    i = np.arange(1, len(x) + 1)
+    lo = np.maximum(0, i - window)
+    return (c[i] - c[lo]) / (i - lo)
+
+
+def _save(fig, path: str | Path) -> Path:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write(path, buf.getvalue())
+    return Path(path)
+
+
+def learning_curve(returns, path: str | Path, window: int = 50, title: str = "",
+                   target: float | None = None) -> Path:
+    """Raw returns (faint) and their ``window``-episode moving average, per episode."""
+    fig, ax = plt.subplots(figsize=(10, 4))
+    ax.plot(returns, alpha=0.3, label="Raw")
+    ax.plot(moving_average(returns, window), label=f"{window}-episode average")
+    if target is not None:
+        ax.axhline(target, color="grey", ls="--", lw=1, label=f"target {target:g}")
+    ax.set_xlabel("Episode")
+    ax.set_ylabel("Total reward")
+    ax.set_title(title)
+    ax.legend()
+    return _save(fig, path)
+
+
+def overlay(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
+            window: int = 50, xlabel: str = "Env steps", title: str = "") -> Path:
+    """Moving averages of several runs on one axis: {label: (x, returns)}."""
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for label, (x, returns) in curves.items():
+        ax.plot(x, moving_average(returns, window), label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"Return ({window}-episode average)")
+    ax.set_title(title)
+    ax.legend(fontsize="small")
+    return _save(fig, path)

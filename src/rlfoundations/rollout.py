@@ -1,0 +1,183 @@
+"""Rollouts: the policy acts in a batch of N envs; a ``Batch`` of transitions, shapes (T, N).
+
+Gymnasium 1.x vector envs reset an env on the step *after* its episode ended (NEXT_STEP
+autoreset): that step ignores the action, returns the reset observation with reward 0 and
+belongs to no episode. Such steps are kept in the arrays (so shapes stay (T, N)) and marked
+``valid = False``; nothing downstream learns from them or counts them as env steps.
+
+Because the reset observation arrives one step late, ``obs[t + 1]`` after a step with
+``terminated | truncated`` is that episode's *final* observation: exactly what a truncated
+episode bootstraps from, V(s_T).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from gymnasium.vector import VectorEnv
+
+
+@dataclass
+class Batch:
+    """T steps of N envs.
+
+    ========== =============== ==========================================================
+    field      shape           meaning
+    ========== =============== ==========================================================
+    obs        (T+1, N, obs)   obs[t] is s_t, seen before step t; obs[T] follows the last
+    actions    (T, N[, act])   a_t as sampled (int64; or float32, unclipped for a Gaussian)
+    rewards    (T, N)          r_t
+    terminated (T, N)          the episode ended in a terminal state at step t
+    truncated  (T, N)          the episode was cut (time limit) at step t
+    valid      (T, N)          False for autoreset steps and steps after an episode
+    ========== =============== ==========================================================
+
+    ``episode_returns``/``episode_lengths``/``episode_end_steps`` list the episodes that
+    finished in this batch, in the order they finished (end step: valid steps of the batch
+    up to and including the episode's last).
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    valid: np.ndarray
+    episode_returns: list[float] = field(default_factory=list)
+    episode_lengths: list[int] = field(default_factory=list)
+    episode_end_steps: list[int] = field(default_factory=list)
+
+    @property
+    def dones(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+    @property
+    def num_steps(self) -> int:
+        """Env transitions in the batch that belong to an episode."""
+        return int(self.valid.sum())
+
+
+class Collector:
+    """Steps ``envs`` with ``actor`` and returns ``Batch`` es.
+
+    ``episodes()``: every env plays one whole episode from a fresh reset (REINFORCE);
+    ``steps(T)``: T steps of every env, carrying episodes over between calls (A2C, PPO).
+    The first reset of the envs uses ``seed``.
+    """
+
+    def __init__(self, envs: VectorEnv, actor, seed: int | None = None,
+                 max_episode_steps: int = 100_000):
+        self.envs, self.actor, self.seed = envs, actor, seed
+        self.n = envs.num_envs
+        self.max_episode_steps = int(max_episode_steps)
+        self._obs: np.ndarray | None = None
+        self._after_done = np.zeros(self.n, dtype=bool)
+        self._ep_return = np.zeros(self.n)
+        self._ep_length = np.zeros(self.n, dtype=np.int64)
+
+    def _reset(self) -> np.ndarray:
+        obs, _ = self.envs.reset(seed=self.seed)
+        self.seed = None  # seed once; later resets continue the env's own RNG
+        self._after_done[:] = False
+        self._ep_return[:] = 0.0
+        self._ep_length[:] = 0
+        return np.asarray(obs, dtype=np.float32)
+
+    def _alloc(self, T: int, obs: np.ndarray, action: np.ndarray):
+        n = self.n
+        return (np.empty((T + 1, *obs.shape), np.float32),
+                np.empty((T, *action.shape), action.dtype),
+                np.zeros((T, n), np.float32), np.zeros((T, n), bool),
+                np.zeros((T, n), bool), np.zeros((T, n), bool))
+
+    def episodes(self, deterministic: bool = False) -> Batch:
+        """One episode per env, all started by a reset; steps after an env's end are invalid.
+
+        An episode still running after ``max_episode_steps`` is cut there (truncated).
+        """
+        obs = self._reset()
+        cap = self.max_episode_steps
+        act, env_act = self.actor.act(obs, deterministic)
+        bufs = self._alloc(min(cap, 1024), obs, np.asarray(act))
+        obs_b, act_b, rew_b, term_b, trunc_b, valid_b = bufs
+        active = np.ones(self.n, dtype=bool)
+        t = 0
+        while True:
+            if t == len(rew_b):  # grow the buffers (an env without a short time limit)
+                bufs = tuple(np.concatenate([x, np.zeros_like(x[: len(rew_b)])]) for x in bufs)
+                obs_b, act_b, rew_b, term_b, trunc_b, valid_b = bufs
+            obs_b[t], act_b[t], valid_b[t] = obs, act, active
+            obs, rew_b[t], term_b[t], trunc_b[t], _ = self.envs.step(env_act)
+            active &= ~(term_b[t] | trunc_b[t])
+            t += 1
+            if not active.any():
+                break
+            if t >= cap:
+                trunc_b[t - 1] |= active
+                break
+            act, env_act = self.actor.act(obs, deterministic)
+        obs_b[t] = obs
+        self._obs = None  # the envs are mid-autoreset: the next collection resets them
+        valid = valid_b[:t]
+        rewards = np.where(valid, rew_b[:t], 0.0)
+        # Episode i ends at its last valid step; order the episodes by when they ended.
+        lengths = valid.sum(0)
+        order = np.argsort(lengths, kind="stable")
+        steps_so_far = np.cumsum(valid.sum(1))
+        return Batch(obs_b[: t + 1], act_b[:t], rew_b[:t], term_b[:t], trunc_b[:t], valid,
+                     [float(rewards[:, i].sum()) for i in order],
+                     [int(lengths[i]) for i in order],
+                     [int(steps_so_far[lengths[i] - 1]) for i in order])
+
+    def steps(self, T: int) -> Batch:
+        """``T`` steps of each env (T * N transitions, autoreset steps marked invalid)."""
+        obs = self._reset() if self._obs is None else self._obs
+        act, env_act = self.actor.act(obs)
+        obs_b, act_b, rew_b, term_b, trunc_b, valid_b = self._alloc(T, obs, np.asarray(act))
+        returns, lengths, ends = [], [], []
+        counted = 0
+        for t in range(T):
+            valid = ~self._after_done
+            obs_b[t], act_b[t], valid_b[t] = obs, act, valid
+            obs, r, term, trunc, _ = self.envs.step(env_act)
+            obs = np.asarray(obs, dtype=np.float32)
+            rew_b[t], term_b[t], trunc_b[t] = r, term, trunc
+            self._ep_return += np.where(valid, r, 0.0)
+            self._ep_length += valid
+            counted += int(valid.sum())
+            done = (term_b[t] | trunc_b[t]) & valid
+            if done.any():
+                for i in np.flatnonzero(done):
+                    returns.append(float(self._ep_return[i]))
+                    lengths.append(int(self._ep_length[i]))
+                    ends.append(counted)
+                self._ep_return[done] = 0.0
+                self._ep_length[done] = 0
+            self._after_done = done
+            if t + 1 < T:
+                act, env_act = self.actor.act(obs)
+        obs_b[T] = obs
+        self._obs = obs
+        return Batch(obs_b, act_b, rew_b, term_b, trunc_b, valid_b, returns, lengths, ends)
+
+
+def concat_envs(batches: list[Batch]) -> Batch:
+    """Episodic batches side by side: (T_max, N_1 + N_2 + ...), the short ones padded with
+    invalid steps (observations padded by repeating the last, so every value stays finite)."""
+    T = max(b.rewards.shape[0] for b in batches)
+
+    def pad(x: np.ndarray, rows: int, mode: str) -> np.ndarray:
+        widths = [(0, rows - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
+        return np.pad(x, widths, mode=mode)
+
+    fields = {"obs": np.concatenate([pad(b.obs, T + 1, "edge") for b in batches], axis=1)}
+    for name in ("actions", "rewards", "terminated", "truncated", "valid"):
+        fields[name] = np.concatenate([pad(getattr(b, name), T, "constant") for b in batches],
+                                      axis=1)
+    offsets = np.cumsum([0] + [b.num_steps for b in batches])
+    return Batch(**fields,
+                 episode_returns=[r for b in batches for r in b.episode_returns],
+                 episode_lengths=[n for b in batches for n in b.episode_lengths],
+                 episode_end_steps=[int(o + e) for b, o in zip(batches, offsets, strict=False)
+                                    for e in b.episode_end_steps])

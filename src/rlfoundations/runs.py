@@ -1,0 +1,146 @@
+"""The run directory: every file written atomically, and read back.
+
+    runs/<name>/
+      config.json          every setting, the algorithm, the seed, package versions
+      progress.csv         one row per episode, per update and per evaluation (``kind``)
+      summary.json         the result (also printed as one JSON line by ``rlf train``)
+      model.safetensors    the policy (and value network) parameters, "policy.<name>", ...
+      learning_curve.png   raw returns and their moving average
+
+Atomic: a file is written to a temporary sibling, flushed, then ``os.replace``d over the
+target, so a run interrupted at any moment leaves each file either complete or absent.
+Models are stored with safetensors: loading a run never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+MODEL_FILE = "model.safetensors"
+
+
+def atomic_write(path: str | Path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    raw = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(raw)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _clean(obj):
+    """JSON has no NaN or inf: they become null."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def write_json(path: str | Path, obj) -> None:
+    atomic_write(path, json.dumps(_clean(obj), indent=2) + "\n")
+
+
+def read_json(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} not found: is {path.parent} a run directory?") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+
+
+class ProgressLog:
+    """progress.csv: rows kept in memory, the whole file rewritten atomically on flush."""
+
+    def __init__(self, path: str | Path | None, columns: list[str]):
+        self.path = None if path is None else Path(path)
+        self.columns = columns
+        self.rows: list[dict] = []
+
+    def add(self, **row) -> None:
+        self.rows.append(row)
+
+    def flush(self) -> None:
+        if self.path is None:
+            return
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, self.columns, extrasaction="ignore", lineterminator="\n")
+        writer.writeheader()
+        for row in self.rows:
+            writer.writerow({k: _fmt(v) for k, v in row.items()})
+        atomic_write(self.path, buf.getvalue())
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    return v
+
+
+def read_progress(run_dir: str | Path, kind: str | None = None) -> list[dict]:
+    """The rows of a run's progress.csv (numbers parsed), optionally of one ``kind``."""
+    path = Path(run_dir) / "progress.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: is {run_dir} a run directory?")
+    rows = []
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            if kind is None or row.get("kind") == kind:
+                rows.append({k: _parse(v) for k, v in row.items()})
+    return rows
+
+
+def _parse(v: str):
+    if v == "":
+        return float("nan")
+    try:
+        return int(v)
+    except ValueError:
+        try:
+            return float(v)
+        except ValueError:
+            return v
+
+
+def save_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
+    """All parameters of ``modules`` in one safetensors file, keys "<module>.<param>".
+
+    Shared tensors (a shared trunk) are stored under each name as separate copies.
+    """
+    tensors = {f"{name}.{k}": v.detach().clone().contiguous()
+               for name, m in modules.items() for k, v in m.state_dict().items()}
+    atomic_write(path, st_save(tensors))
+
+
+def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
+    """Load parameters saved by ``save_modules`` into ``modules`` (strict)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found")
+    tensors = st_load(path.read_bytes())
+    for name, m in modules.items():
+        prefix = f"{name}."
+        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        m.load_state_dict(state, strict=True)

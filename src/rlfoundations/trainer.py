@@ -1,0 +1,230 @@
+"""The training loop every algorithm shares: collect -> update -> log -> evaluate -> save.
+
+An algorithm (``rlfoundations.algos``) provides ``collect(collector) -> Batch``,
+``update(batch) -> metrics``, ``finished(env_steps)`` and ``modules()``; everything else
+(seeding, envs, run directory, progress bar, evaluation, Ctrl-C) lives here, once.
+
+Timing: ``train_wall_s`` counts collection and updates only; evaluation, logging and
+file writes are excluded, so "time to solve" measures learning, not bookkeeping.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rlfoundations import __version__
+from rlfoundations.envs import check_env_id, make_env
+from rlfoundations.evaluate import Evaluator
+from rlfoundations.rollout import Collector
+from rlfoundations.runs import MODEL_FILE, ProgressLog, save_modules, write_json
+from rlfoundations.settings import DEFAULT_TARGETS, TrainSettings, make_settings
+
+EPISODE_COLUMNS = ["kind", "env_steps", "wall_s", "episode", "return", "length"]
+EVAL_COLUMNS = ["eval_mean", "eval_std"]
+FLUSH_EVERY_S = 2.0
+
+
+ALGORITHMS = {"reinforce": ("reinforce", "Reinforce", "ReinforceSettings"),
+              "a2c": ("a2c", "A2C", "A2CSettings"), "ppo": ("ppo", "PPO", "PPOSettings")}
+
+
+def algorithm(algo: str) -> tuple[type, type]:
+    """(algorithm class, settings class) of ``algo``."""
+    if algo not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGORITHMS)}")
+    module, cls, settings = ALGORITHMS[algo]
+    mod = importlib.import_module(f"rlfoundations.algos.{module}")
+    return getattr(mod, cls), getattr(mod, settings)
+
+
+def settings_for(algo: str, preset: str | None = None, **overrides) -> TrainSettings:
+    return make_settings(algorithm(algo)[1], algo, preset, **overrides)
+
+
+def target_for(env_id: str, target: float | None) -> float | None:
+    """The solved threshold: ``target``, else the spec's reward_threshold, else ours."""
+    if target is not None:
+        return float(target)
+    threshold = check_env_id(env_id).reward_threshold
+    return float(threshold) if threshold is not None else DEFAULT_TARGETS.get(env_id)
+
+
+def versions() -> dict[str, str]:
+    import gymnasium
+
+    return {"rlfoundations": __version__, "torch": torch.__version__,
+            "gymnasium": gymnasium.__version__, "numpy": np.__version__,
+            "python": sys.version.split()[0]}
+
+
+def default_run_dir(algo: str, s: TrainSettings) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path(s.runs_root) / f"{algo}-{s.env}-s{s.seed}-{stamp}"
+    path, k = base, 1
+    while path.exists():
+        k += 1
+        path = base.with_name(f"{base.name}-{k}")
+    return path
+
+
+class Trainer:
+    def __init__(self, algo: str, settings: TrainSettings):
+        self.algo_name, self.s = algo, settings
+        s = settings
+        torch.set_num_threads(s.torch_threads)
+        torch.manual_seed(s.seed)
+        self.target = target_for(s.env, s.target)
+        self.envs = make_env(s.env, s.num_envs, s.seed)
+        cls = algorithm(algo)[0]
+        rng = np.random.default_rng(s.seed)
+        self.agent = cls(s, self.envs.single_observation_space, self.envs.single_action_space,
+                         rng)
+        spec = check_env_id(s.env)
+        self.collector = Collector(self.envs, self.agent.actor, s.seed,
+                                   spec.max_episode_steps or 100_000)
+        self.run_dir = None
+        if s.save:
+            self.run_dir = Path(s.run_dir) if s.run_dir else default_run_dir(algo, s)
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_json(self.run_dir / "config.json",
+                       {"algo": algo, **dataclasses.asdict(s), "target": self.target,
+                        "versions": versions()})
+        columns = EPISODE_COLUMNS + ["update", *self.agent.metrics] + EVAL_COLUMNS
+        self.log = ProgressLog(self.run_dir / "progress.csv" if self.run_dir else None, columns)
+
+    def run(self) -> dict:
+        s, agent = self.s, self.agent
+        evaluator = Evaluator(agent.policy, s.env, s.eval_episodes, s.seed + 10_000)
+        env_steps = episodes = updates = 0
+        train_s = 0.0
+        next_eval = s.eval_every if s.eval_every else None
+        solved_at = (None, None)
+        last_eval = (float("nan"), float("nan"))
+        returns: list[float] = []
+        last_flush = time.perf_counter()
+        interrupted = False
+        progress = _Progress(self.algo_name, s, quiet=s.quiet)
+
+        def evaluate() -> None:
+            nonlocal last_eval, solved_at
+            r = evaluator()
+            last_eval = (float(r.mean()), float(r.std()))
+            self.log.add(kind="eval", env_steps=env_steps, wall_s=train_s,
+                         eval_mean=last_eval[0], eval_std=last_eval[1])
+            if self.target is not None and last_eval[0] >= self.target and solved_at[0] is None:
+                solved_at = (env_steps, train_s)
+
+        try:
+            while not agent.finished(env_steps):
+                t0 = time.perf_counter()
+                batch = agent.collect(self.collector)
+                metrics = agent.update(batch)
+                train_s += time.perf_counter() - t0
+                for r, n, end in zip(batch.episode_returns, batch.episode_lengths,
+                                     batch.episode_end_steps, strict=True):
+                    episodes += 1
+                    returns.append(r)
+                    self.log.add(kind="episode", env_steps=env_steps + end, wall_s=train_s,
+                                 episode=episodes, length=n, **{"return": r})
+                env_steps += batch.num_steps
+                updates += 1
+                self.log.add(kind="update", env_steps=env_steps, wall_s=train_s,
+                             update=updates, **metrics)
+                if next_eval is not None and env_steps >= next_eval:
+                    next_eval += s.eval_every * (1 + (env_steps - next_eval) // s.eval_every)
+                    evaluate()
+                    if s.stop_when_solved and solved_at[0] is not None:
+                        break
+                progress.update(episodes, env_steps, train_s, returns, last_eval[0])
+                if self.run_dir and time.perf_counter() - last_flush > FLUSH_EVERY_S:
+                    self.log.flush()
+                    last_flush = time.perf_counter()
+            if not (s.stop_when_solved and solved_at[0] is not None):
+                evaluate()  # the final evaluation
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            progress.close()
+            evaluator.close()
+            self.envs.close()
+        summary = {
+            "algo": self.algo_name, "env": s.env, "seed": s.seed, "episodes": episodes,
+            "env_steps": env_steps, "train_wall_s": round(train_s, 4),
+            "solved": solved_at[0] is not None, "solved_at_env_steps": solved_at[0],
+            "solved_at_train_wall_s": None if solved_at[1] is None else round(solved_at[1], 4),
+            "final_eval_mean": last_eval[0], "final_eval_std": last_eval[1],
+        }
+        if interrupted:
+            summary["interrupted"] = True
+        if self.run_dir:
+            summary["run_dir"] = str(self.run_dir)
+            self._save(returns)
+            write_json(self.run_dir / "summary.json", summary)
+        return summary
+
+    def _save(self, returns: list[float]) -> None:
+        from rlfoundations.plots import learning_curve
+
+        self.log.flush()
+        save_modules(self.run_dir / MODEL_FILE, self.agent.modules())
+        if returns:
+            learning_curve(returns, self.run_dir / "learning_curve.png",
+                           title=f"{self.algo_name} on {self.s.env} (seed {self.s.seed})",
+                           target=self.target)
+
+
+class _Progress:
+    """A rich progress bar over the budget: episodes (REINFORCE) or env steps."""
+
+    def __init__(self, algo: str, s: TrainSettings, quiet: bool):
+        self.bar = None
+        if quiet:
+            return
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        self.by_episodes = hasattr(s, "episodes")
+        total = s.episodes if self.by_episodes else s.total_timesteps
+        unit = "episodes" if self.by_episodes else "steps"
+        self.bar = Progress(TextColumn(f"{algo} {s.env}"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn(unit + " {task.fields[info]}"), transient=False,
+                            console=_stderr_console())
+        self.task = self.bar.add_task("train", total=total, info="")
+        self.bar.start()
+        self.last = 0.0
+
+    def update(self, episodes, env_steps, train_s, returns, eval_mean) -> None:
+        if self.bar is None or time.perf_counter() - self.last < 0.1:
+            return
+        self.last = time.perf_counter()
+        mean = float(np.mean(returns[-50:])) if returns else float("nan")
+        info = (f"| return(50) {mean:7.1f} | eval {eval_mean:7.1f} | "
+                f"{env_steps / max(train_s, 1e-9):,.0f} steps/s")
+        self.bar.update(self.task, completed=episodes if self.by_episodes else env_steps,
+                        info=info)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def train(algo: str = "reinforce", preset: str | None = None, **overrides) -> dict:
+    """Train ``algo`` with its settings (preset for the env, then ``overrides``); the summary.
+
+    Ctrl-C stops the run cleanly: what was done is saved and the summary says
+    ``"interrupted": true``.
+    """
+    settings = settings_for(algo, preset, **overrides)
+    return Trainer(algo, settings).run()
