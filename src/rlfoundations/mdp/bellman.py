@@ -1,0 +1,209 @@
+"""Bellman backups (lesson section 71.4) as sparse mat-vecs, and the fast sweep kernel.
+
+    Q(s,a) = R(s,a) + gamma sum_s' P(s'|s,a) V(s')          (backup of V)
+    (T V)(s) = max_a Q(s,a)                                  (optimality operator)
+    (T^pi V)(s) = sum_a pi(a|s) Q(s,a)                       (policy operator)
+
+The kernel. ``P @ V`` with P in CSR (S*A, S) is bound by the random gather of V(s') once V
+no longer fits in a core's L2 cache (about 2 GB/s with plain scipy on a random MDP of 1M
+states). :class:`SweepOperator` therefore splits P into column blocks whose slice of V fits
+in L2 (stored as one CSR matrix with rows (block, s*A+a) and block-local columns), and splits
+the rows over threads; scipy's ``csr_matvec`` releases the GIL, so the threads run in
+parallel. Each block accumulates into the same output: out(s*A+a) += P_b(.|s,a) . V_b.
+Small models use a single block and a single thread. There is no Python loop over states:
+the loops run over blocks and threads only.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import scipy.sparse as sp
+
+try:  # scipy's in-place y += A x kernel (releases the GIL); public fallback below
+    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
+except ImportError:  # pragma: no cover - scipy internals moved
+    _csr_matvec = None
+
+L2_BYTES = 1 << 20  # target bytes of V per column block (half of a 2 MiB L2)
+PARALLEL_NNZ = 200_000  # below this, one thread
+_POOL: ThreadPoolExecutor | None = None
+
+
+def num_threads() -> int:
+    """Threads for the sweep: $RLF_NUM_THREADS, else the CPUs this process may use."""
+    env = os.environ.get("RLF_NUM_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _pool(n: int) -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None or _POOL._max_workers < n:
+        _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="rlf-sweep")
+    return _POOL
+
+
+class SweepOperator:
+    """y = P @ x for a CSR P of shape (n, S), column-blocked and threaded.
+
+    Build cost O(nnz) (one stable radix sort of the block ids). Memory: a second copy of
+    P's indices and data, plus one row pointer per (block, row).
+    """
+
+    def __init__(self, P: sp.csr_matrix, threads: int | None = None,
+                 block_bytes: int = L2_BYTES) -> None:
+        n, S = P.shape
+        self.shape = (n, S)
+        self.nnz = P.nnz
+        self.threads = 1 if P.nnz < PARALLEL_NNZ else (threads or num_threads())
+        width = max(1, block_bytes // 8)
+        nblocks = max(1, -(-S // width))
+        if nblocks == 1:
+            width = S
+            indptr, indices, data = P.indptr, P.indices, P.data
+        else:
+            bid = (P.indices // width).astype(np.int16 if nblocks < 2**15 else np.int32)
+            order = np.argsort(bid, kind="stable")  # radix sort: keeps rows in order per block
+            rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(P.indptr))
+            counts = np.bincount(bid.astype(np.int64) * n + rows, minlength=nblocks * n)
+            del rows
+            indptr = np.zeros(nblocks * n + 1, dtype=np.int64)
+            np.cumsum(counts, out=indptr[1:])
+            del counts
+            if indptr[-1] < 2**31 - 1:
+                indptr = indptr.astype(np.int32)
+            indices = (P.indices[order] - bid[order].astype(P.indices.dtype) * width)
+            indices = indices.astype(P.indices.dtype, copy=False)
+            data = P.data[order]
+            del order, bid
+        self.width, self.nblocks = width, nblocks
+        self.indptr, self.indices, self.data = indptr, indices, data
+        cuts = np.linspace(0, n, self.threads + 1).astype(np.int64)
+        self._rows = [(int(cuts[i]), int(cuts[i + 1])) for i in range(self.threads)]
+        self._xpad = np.zeros(nblocks * width)
+
+    def bytes_per_matvec(self) -> int:
+        """Bytes a mat-vec must move at least: P's data and indices, row pointers, x, y."""
+        n, S = self.shape
+        return self.nnz * (self.data.itemsize + self.indices.itemsize) + (n + 1) * 4 + \
+            n * 8 + S * 8
+
+    def _run_rows(self, r0: int, r1: int, x: np.ndarray, y: np.ndarray) -> None:
+        yr = y[r0:r1]
+        yr[:] = 0.0
+        n, w = self.shape[0], self.width
+        for b in range(self.nblocks):
+            lo = b * n
+            ptr = self.indptr[lo + r0: lo + r1 + 1]
+            xb = x[b * w:(b + 1) * w]
+            if _csr_matvec is not None:
+                _csr_matvec(r1 - r0, w, ptr, self.indices, self.data, xb, yr)
+            else:  # pragma: no cover
+                m = sp.csr_matrix((self.data, self.indices, ptr - ptr[0]), shape=(r1 - r0, w))
+                yr += m @ xb
+
+    def matvec(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """out = P @ x, shape (n,)."""
+        n, S = self.shape
+        if out is None:
+            out = np.empty(n)
+        if self.nblocks > 1:
+            self._xpad[:S] = x
+            x = self._xpad
+        else:
+            x = np.ascontiguousarray(x, dtype=np.float64)
+        if self.threads == 1:
+            self._run_rows(0, n, x, out)
+        else:
+            futures = [_pool(self.threads).submit(self._run_rows, r0, r1, x, out)
+                       for r0, r1 in self._rows]
+            for f in futures:
+                f.result()
+        return out
+
+
+def operator(mdp) -> SweepOperator:
+    """The cached sweep operator of ``mdp`` (built on first use from its effective P)."""
+    op = getattr(mdp, "_operator", None)
+    if op is None:
+        op = SweepOperator(mdp._P_eff)
+        mdp._operator = op
+    return op
+
+
+def bellman_backup(mdp, V: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Q(s,a) = R(s,a) + gamma sum_s' P(s'|s,a) V(s'), shape (S, A).
+
+    Terminal states get Q = 0 and unavailable actions Q = -inf.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    if V.shape != (mdp.S,):
+        raise ValueError(f"V must have shape (S,) = ({mdp.S},); got {V.shape}")
+    flat = operator(mdp).matvec(V, None if out is None else out.reshape(-1))
+    flat *= mdp.gamma
+    flat += mdp._R_eff.reshape(-1)
+    Q = flat.reshape(mdp.S, mdp.A)
+    if mdp.has_mask:
+        Q[~mdp._q_mask] = -np.inf
+    return Q
+
+
+def max_over_actions(mdp, Q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """V(s) = max_a Q(s,a), shape (S,); 0 at terminal states (even if no action is available)."""
+    if out is None:
+        out = np.empty(mdp.S)
+    # A strided maximum per action column is faster than a reduce over a length-A axis.
+    np.copyto(out, Q[:, 0])
+    for a in range(1, mdp.A):  # a loop over actions, not states
+        np.maximum(out, Q[:, a], out=out)
+    if mdp.terminal.any():
+        out[mdp.terminal] = 0.0
+    return out
+
+
+def q_from_v(mdp, V: np.ndarray) -> np.ndarray:
+    """Q(s,a) = R(s,a) + gamma sum_s' P(s'|s,a) V(s'), shape (S, A) (lesson 71.4).
+
+    With V = V^pi this is Q^pi; with V = V* it is Q*. Terminal states get 0, unavailable
+    actions -inf.
+    """
+    return bellman_backup(mdp, V)
+
+
+def advantage(Q: np.ndarray, V: np.ndarray | None = None) -> np.ndarray:
+    """A(s,a) = Q(s,a) - V(s), shape (S, A) (lesson 71.3).
+
+    With V omitted, V(s) = max_a Q(s,a), so max_a A(s,a) = 0 (the optimal advantage A*
+    when Q = Q*). Unavailable actions (Q = -inf) keep A = -inf.
+    """
+    Q = np.asarray(Q, dtype=np.float64)
+    if V is None:
+        V = Q.max(axis=1)
+    V = np.asarray(V, dtype=np.float64)
+    if V.shape != Q.shape[:1]:
+        raise ValueError(f"V must have shape (S,) = ({Q.shape[0]},); got {V.shape}")
+    return Q - V[:, None]
+
+
+def bellman_residual(mdp, V: np.ndarray, policy: np.ndarray | None = None) -> float:
+    """||T V - V||_inf: the optimality operator, or T^pi when ``policy`` (S, A) is given.
+
+    For gamma < 1 it bounds the distance to the fixed point:
+    ||V - V*||_inf <= ||T V - V||_inf / (1 - gamma).
+    """
+    V = np.asarray(V, dtype=np.float64)
+    Q = bellman_backup(mdp, V)
+    if policy is None:
+        TV = max_over_actions(mdp, Q)
+    else:
+        pi = mdp.check_policy(policy)
+        TV = np.einsum("sa,sa->s", pi, np.where(np.isfinite(Q), Q, 0.0))
+        TV[mdp.terminal] = 0.0
+    return float(np.max(np.abs(TV - V), initial=0.0))

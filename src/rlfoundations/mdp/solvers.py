@@ -1,0 +1,433 @@
+"""Policy evaluation, value iteration and policy iteration (lesson sections 71.3-71.4).
+
+Bellman expectation equation (policy evaluation):
+
+    V^pi(s) = sum_a pi(a|s) sum_s' P(s'|s,a) [R(s,a) + gamma V^pi(s')]
+    Q^pi(s,a) = R(s,a) + gamma sum_s' P(s'|s,a) sum_a' pi(a'|s') Q^pi(s',a')
+
+in matrix form (I - gamma P_pi) V^pi = R_pi, with P_pi (S, S) and R_pi (S,).
+
+Bellman optimality equation (value iteration, policy iteration):
+
+    V*(s) = max_a [R(s,a) + gamma sum_s' P(s'|s,a) V*(s')]
+
+Stopping rules (gamma < 1). T is a gamma-contraction in the sup norm, so for any V
+
+    ||T V - V*||_inf <= gamma / (1 - gamma) ||T V - V||_inf                        (sup bound)
+
+and, when every row of P sums to 1 (no terminal states), the tighter bounds of MacQueen
+(Puterman 1994, Thm 6.6.3), with d = T V - V and c = gamma / (1 - gamma):
+
+    T V + c min_s d(s)  <=  V*  <=  T V + c max_s d(s)                           (span bound)
+
+Value iteration returns V = T V_k + c (max d + min d) / 2, whose error is at most
+c (max d - min d) / 2; it stops as soon as that bound (or the sup bound, with terminal
+states) is <= tol, so ||V - V*||_inf <= tol. ``result.bound`` reports the bound reached.
+
+gamma = 1 (episodic MDPs with terminal states): there is no contraction; the iterative
+methods stop when ||V_{k+1} - V_k||_inf <= tol, which is *not* a bound on the error
+(``result.bound`` is inf). The exact evaluation first checks that from every state the
+policy reaches a terminal state (or a closed set of zero-reward states, whose value is 0);
+otherwise (I - P_pi) is singular and a ValueError names the states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
+
+from .bellman import SweepOperator, advantage, bellman_backup, max_over_actions, operator
+from .model import TabularMDP
+from .policies import greedy_policy, uniform_policy
+
+DIRECT_SOLVE_MAX_S = 5_000  # above this (and gamma < 1) exact evaluation uses GMRES
+
+
+@dataclass
+class SolveResult:
+    """What a solver returns.
+
+    V (S,), Q (S, A) (-inf for unavailable actions), policy (S, A): the greedy policy of Q
+    for the optimal solvers, the evaluated policy for ``policy_evaluation``. ``iterations``:
+    sweeps (value iteration, iterative evaluation), policy evaluations (policy iteration)
+    or outer steps (modified PI). ``residual`` = ||T V - V||_inf at the returned V (T^pi for
+    evaluation). ``bound``: the guaranteed ||V - V*||_inf (or ||V - V^pi||_inf); inf where
+    none holds (gamma = 1). ``trace``: V_0, V_1, ..., V_k as a (k+1, S) array when asked.
+    """
+
+    V: np.ndarray
+    Q: np.ndarray
+    policy: np.ndarray
+    iterations: int
+    residual: float
+    bound: float
+    converged: bool
+    method: str
+    gamma: float
+    trace: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def A(self) -> np.ndarray:
+        """A(s,a) = Q(s,a) - V(s), shape (S, A)."""
+        return advantage(self.Q, self.V)
+
+
+# ------------------------------------------------------------------ helpers
+def _stop_bound(d_max: float, d_min: float, gamma: float, span: bool) -> tuple[float, float]:
+    """(bound on ||V' - V*||, shift) for V' = T V + shift, from d = T V - V."""
+    if gamma >= 1.0:
+        return np.inf, 0.0
+    c = gamma / (1.0 - gamma)
+    if span:
+        return c * (d_max - d_min) / 2.0, c * (d_max + d_min) / 2.0
+    return c * max(d_max, -d_min), 0.0
+
+
+def _onehot(actions: np.ndarray, A: int) -> np.ndarray:
+    pi = np.zeros((actions.shape[0], A))
+    pi[np.arange(actions.shape[0]), actions] = 1.0
+    return pi
+
+
+def _final(mdp: TabularMDP, V: np.ndarray, **kw) -> SolveResult:
+    """Q = backup(V), the greedy policy and the residual ||T V - V|| at the returned V."""
+    Q = bellman_backup(mdp, V)
+    TV = max_over_actions(mdp, Q)
+    residual = float(np.max(np.abs(TV - V), initial=0.0))
+    return SolveResult(V=V, Q=Q, policy=greedy_policy(Q), residual=residual,
+                       gamma=mdp.gamma, **kw)
+
+
+def _reaches(graph: sp.csr_matrix, targets: np.ndarray) -> np.ndarray:
+    """Boolean (S,): states with a path to a target state in ``graph`` (edge s -> s')."""
+    S = graph.shape[0]
+    # Reverse the graph and add a virtual source S with an edge to every target.
+    g = sp.csr_matrix(graph, dtype=np.float64).T.tocsr()
+    t = np.flatnonzero(targets)
+    extra = sp.csr_matrix((np.ones(t.size), (np.full(t.size, S), t)), shape=(S + 1, S + 1))
+    g = sp.bmat([[g, None], [None, sp.csr_matrix((1, 1))]], format="csr") + extra
+    order = csgraph.breadth_first_order(g, S, directed=True, return_predecessors=False)
+    reached = np.zeros(S + 1, dtype=bool)
+    reached[order] = True
+    return reached[:S]
+
+
+def _describe(mdp: TabularMDP, states: np.ndarray, limit: int = 6) -> str:
+    idx = np.flatnonzero(states)
+    names = ", ".join(mdp.state_label(s) for s in idx[:limit])
+    more = f" and {idx.size - limit} more" if idx.size > limit else ""
+    return f"{idx.size} state(s): {names}{more}"
+
+
+def _episodic_pins(mdp: TabularMDP, P_pi: sp.csr_matrix, R_pi: np.ndarray) -> np.ndarray:
+    """gamma = 1: states whose value is 0 (terminal, or in a closed zero-reward class).
+
+    Raises ValueError if some state cannot reach them: (I - P_pi) would be singular.
+    """
+    S = mdp.S
+    n, labels = csgraph.connected_components(P_pi, directed=True, connection="strong")
+    coo = P_pi.tocoo()
+    leaving = labels[coo.row] != labels[coo.col]
+    open_class = np.zeros(n, dtype=bool)
+    open_class[labels[coo.row[leaving]]] = True
+    reward = np.bincount(labels, weights=np.abs(R_pi), minlength=n)
+    pinned = ((~open_class) & (reward == 0.0))[labels] | mdp.terminal
+    bad = ~_reaches(P_pi, pinned) if not pinned.all() else np.zeros(S, dtype=bool)
+    if bad.any():
+        raise ValueError(
+            f"gamma = 1 and the policy never reaches a terminal state from {_describe(mdp, bad)}"
+            "; their values are infinite or undefined. Mark terminal states, use a policy that "
+            "reaches one, or use gamma < 1")
+    return pinned
+
+
+def _solve_linear(M: sp.csr_matrix, b: np.ndarray, direct: bool) -> np.ndarray:
+    """Solve M V = b: sparse LU (direct) or GMRES to a relative residual of 1e-13."""
+    if direct:
+        return spla.spsolve(M.tocsc(), b)
+    scale = max(float(np.max(np.abs(b), initial=0.0)), 1e-300)
+    x, info = spla.gmres(M, b, rtol=1e-13, atol=1e-14 * scale, restart=60, maxiter=200)
+    if info != 0 or np.max(np.abs(M @ x - b), initial=0.0) > 1e-9 * scale:
+        return spla.spsolve(M.tocsc(), b)  # pragma: no cover - GMRES stalled
+    return x
+
+
+# --------------------------------------------------------------- evaluation
+def policy_evaluation(
+    mdp: TabularMDP,
+    policy: np.ndarray,
+    method: str = "exact",
+    tol: float = 1e-8,
+    max_iter: int = 100_000,
+    *,
+    inplace: bool = False,
+    iterations: int | None = None,
+    trace: bool = False,
+) -> SolveResult:
+    """V^pi and Q^pi of a stochastic policy pi(a|s) given as an (S, A) array.
+
+        V^pi(s) = sum_a pi(a|s) sum_s' P(s'|s,a) [R(s,a) + gamma V^pi(s')]
+
+    method="exact": the sparse linear solve (I - gamma P_pi) V = R_pi (LU for small S or
+    gamma = 1, else GMRES to a relative residual of 1e-13). method="iterative": synchronous
+    sweeps V_{k+1} = R_pi + gamma P_pi V_k (``inplace=True``: Gauss-Seidel sweeps, still a
+    gamma-contraction, done as one sparse triangular solve per sweep), stopped when the
+    bound of the module docstring guarantees ||V - V^pi||_inf <= tol. ``iterations=K`` runs
+    exactly K sweeps instead (the bound is then reported, not enforced).
+    """
+    if method not in ("exact", "iterative"):
+        raise ValueError(f"method must be 'exact' or 'iterative', got {method!r}")
+    if tol < 0 or not np.isfinite(tol):
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    pi = mdp.check_policy(policy)
+    pi[mdp.terminal] = uniform_policy(mdp._q_mask[mdp.terminal])
+    gamma, S = mdp.gamma, mdp.S
+    P_pi, R_pi = mdp.P_pi(pi), mdp.R_pi(pi)
+    pinned = _episodic_pins(mdp, P_pi, R_pi) if gamma >= 1.0 else mdp.terminal
+    if gamma >= 1.0 and pinned.any():
+        keep = sp.diags_array((~pinned).astype(np.float64), format="csr")
+        P_pi = sp.csr_matrix(keep @ P_pi)
+        R_pi = np.where(pinned, 0.0, R_pi)
+    traj = None
+    if method == "exact":
+        M = sp.csr_matrix(sp.eye_array(S, format="csr") - gamma * P_pi)
+        V = _solve_linear(M, R_pi, direct=S <= DIRECT_SOLVE_MAX_S or gamma >= 1.0)
+        V[pinned] = 0.0
+        its, bound, converged = 1, 0.0, True
+    else:
+        V, its, bound, converged, traj = _iterate_policy(
+            mdp, P_pi, R_pi, tol, max_iter, inplace, iterations, trace)
+    Q = bellman_backup(mdp, V)
+    TV = np.einsum("sa,sa->s", pi, np.where(np.isfinite(Q), Q, 0.0))
+    TV[mdp.terminal] = 0.0
+    residual = float(np.max(np.abs(TV - V), initial=0.0))
+    if method == "exact" and gamma < 1.0:
+        bound = residual / (1.0 - gamma)
+    elif method == "exact":
+        bound = np.inf if residual > 1e-9 else 0.0
+    name = "evaluate-exact" if method == "exact" else (
+        "evaluate-gauss-seidel" if inplace else "evaluate-iterative")
+    return SolveResult(V=V, Q=Q, policy=pi, iterations=its, residual=residual, bound=bound,
+                       converged=converged, method=name, gamma=gamma, trace=traj)
+
+
+def _iterate_policy(mdp, P_pi, R_pi, tol, max_iter, inplace, iterations, trace):
+    gamma, S = mdp.gamma, mdp.S
+    V = np.zeros(S)
+    traj = [V.copy()] if trace else None
+    span = not mdp.terminal.any() and not inplace
+    if inplace:
+        lower = sp.csr_matrix(sp.tril(P_pi, k=-1, format="csr") * (-gamma)
+                              + sp.eye_array(S, format="csr"))
+        upper = sp.csr_matrix(sp.triu(P_pi, k=0, format="csr"))
+    else:
+        op = SweepOperator(P_pi)
+        buf = np.empty(S)
+    limit = iterations if iterations is not None else max_iter
+    bound, converged, k = np.inf, False, 0
+    for step in range(1, limit + 1):  # a loop over sweeps; each sweep is vectorized
+        k = step
+        if inplace:
+            rhs = R_pi + gamma * (upper @ V)
+            Vn = spla.spsolve_triangular(lower, rhs, lower=True, unit_diagonal=True)
+        else:
+            Vn = op.matvec(V, buf).copy()
+            Vn *= gamma
+            Vn += R_pi
+        d = Vn - V
+        d_max, d_min = float(d.max()), float(d.min())
+        bound, shift = _stop_bound(d_max, d_min, gamma, span)
+        V = Vn
+        if trace:
+            traj.append(V.copy())
+        if iterations is not None:
+            continue
+        if (gamma < 1.0 and bound <= tol) or (gamma >= 1.0 and max(d_max, -d_min) <= tol):
+            if shift:
+                V = V + shift
+            converged = True
+            break
+    if iterations is not None:
+        converged = gamma < 1.0 and bound <= tol
+    return V, k, bound, converged, (np.array(traj) if trace else None)
+
+
+# ---------------------------------------------------------- value iteration
+def _check_episodic(mdp: TabularMDP) -> None:
+    """gamma = 1: every state must reach a terminal state under some action sequence."""
+    if mdp.terminal.all():
+        return
+    P = mdp._P_eff.tocoo()
+    graph = sp.csr_matrix((np.ones(P.nnz), (P.row // mdp.A, P.col)), shape=(mdp.S, mdp.S))
+    bad = ~_reaches(graph, mdp.terminal)
+    if bad.any():
+        raise ValueError(f"gamma = 1 and no policy reaches a terminal state from "
+                         f"{_describe(mdp, bad)}; mark terminal states or use gamma < 1")
+
+
+def value_iteration(
+    mdp: TabularMDP,
+    tol: float = 1e-6,
+    max_iter: int = 100_000,
+    trace: bool = False,
+    *,
+    iterations: int | None = None,
+    V0: np.ndarray | None = None,
+    extrapolate: bool = True,
+) -> SolveResult:
+    """V*, Q* and the greedy policy by value iteration.
+
+        V_{k+1}(s) = max_a [R(s,a) + gamma sum_s' P(s'|s,a) V_k(s')],   V_0 = 0 (or V0)
+
+    Stops when the bound of the module docstring guarantees ||V - V*||_inf <= tol (for
+    gamma < 1; with ``extrapolate`` and no terminal states the returned V is MacQueen's
+    midpoint V_k + c (max d + min d) / 2, else V_k). gamma = 1: stops when
+    ||V_{k+1} - V_k||_inf <= tol (no bound). ``iterations=K`` runs exactly K sweeps and
+    returns V_K (the lesson's exercise). ``trace=True`` keeps V_0, ..., V_k.
+    """
+    if tol < 0 or not np.isfinite(tol):
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    if iterations is not None and iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations}")
+    gamma, S, A = mdp.gamma, mdp.S, mdp.A
+    if gamma >= 1.0 and iterations is None:
+        _check_episodic(mdp)
+    V = np.zeros(S) if V0 is None else np.array(V0, dtype=np.float64)
+    if V.shape != (S,):
+        raise ValueError(f"V0 must have shape (S,) = ({S},); got {V.shape}")
+    V[mdp.terminal] = 0.0
+    span = extrapolate and not mdp.terminal.any()
+    qbuf, Vn, d = np.empty(S * A), np.empty(S), np.empty(S)
+    traj = [V.copy()] if trace else None
+    limit = iterations if iterations is not None else max_iter
+    bound, converged, k = np.inf, False, 0
+    operator(mdp)
+    for step in range(1, limit + 1):  # a loop over sweeps; each sweep is one sparse mat-vec
+        k = step
+        Q = bellman_backup(mdp, V, out=qbuf)
+        max_over_actions(mdp, Q, out=Vn)
+        np.subtract(Vn, V, out=d)
+        d_max, d_min = float(d.max()), float(d.min())
+        V, Vn = Vn, V
+        if trace:
+            traj.append(V.copy())
+        if iterations is not None:
+            bound = _stop_bound(d_max, d_min, gamma, False)[0]
+            continue
+        bound, shift = _stop_bound(d_max, d_min, gamma, span)
+        if (gamma < 1.0 and bound <= tol) or (gamma >= 1.0 and max(d_max, -d_min) <= tol):
+            if shift:
+                V += shift
+            converged = True
+            break
+    if iterations is not None:
+        converged = gamma < 1.0 and bound <= tol
+    return _final(mdp, V.copy(), iterations=k, bound=float(bound), converged=converged,
+                  method="value-iteration", trace=np.array(traj) if trace else None)
+
+
+# --------------------------------------------------------- policy iteration
+def _improve(Q: np.ndarray, current: np.ndarray | None) -> np.ndarray:
+    """argmax_a Q(s,a), keeping the current action where it ties the max (no cycling)."""
+    best = np.argmax(Q, axis=1)
+    if current is None:
+        return best
+    rows = np.arange(Q.shape[0])
+    qmax = Q[rows, best]
+    keep = Q[rows, current] >= qmax - 1e-12 * (1.0 + np.abs(qmax))
+    return np.where(keep, current, best)
+
+
+def policy_iteration(
+    mdp: TabularMDP,
+    policy: np.ndarray | None = None,
+    max_iter: int = 1_000,
+) -> SolveResult:
+    """Policy iteration with exact evaluation.
+
+        evaluate: (I - gamma P_pi) V^pi = R_pi
+        improve:  pi'(s) = argmax_a Q^pi(s,a)    (ties keep the current action)
+
+    Starts from ``policy`` (default: uniform over the available actions, which is proper
+    in episodic MDPs where any policy that tries every action reaches a terminal state) and
+    stops when the policy no longer changes; ``iterations`` counts evaluations.
+    """
+    S, A = mdp.S, mdp.A
+    pi = uniform_policy(mdp._q_mask) if policy is None else mdp.check_policy(policy)
+    current = None
+    converged, k = False, 0
+    for step in range(1, max_iter + 1):  # a loop over policies, each step vectorized
+        k = step
+        ev = policy_evaluation(mdp, pi, method="exact")
+        new = _improve(ev.Q, current)
+        if current is not None and np.array_equal(new, current):
+            converged = True
+            break
+        current = new
+        pi = _onehot(new, A)
+    V = ev.V
+    res = _final(mdp, V, iterations=k, bound=np.inf, converged=converged,
+                 method="policy-iteration")
+    res.bound = res.residual / (1.0 - mdp.gamma) if mdp.gamma < 1.0 else (
+        0.0 if converged and res.residual <= 1e-9 else np.inf)
+    del S
+    return res
+
+
+def modified_policy_iteration(
+    mdp: TabularMDP,
+    m: int = 20,
+    tol: float = 1e-6,
+    max_iter: int = 100_000,
+    trace: bool = False,
+) -> SolveResult:
+    """Modified policy iteration (Puterman 1994, 6.5): greedy step, then m-1 sweeps of T^pi.
+
+        pi_{k+1}(s) = argmax_a Q_k(s,a),   V_{k+1} = (T^{pi_{k+1}})^m V_k
+
+    m = 1 is value iteration, m -> inf policy iteration. Stops on the same bound as
+    :func:`value_iteration` (``||V - V*||_inf <= tol`` for gamma < 1).
+    """
+    if m < 1:
+        raise ValueError(f"m must be >= 1, got {m}")
+    if tol < 0 or not np.isfinite(tol):
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    gamma, S, A = mdp.gamma, mdp.S, mdp.A
+    if gamma >= 1.0:
+        _check_episodic(mdp)
+    span = not mdp.terminal.any()
+    V = np.zeros(S)
+    qbuf, TV = np.empty(S * A), np.empty(S)
+    traj = [V.copy()] if trace else None
+    rows_base = np.arange(S) * A
+    bound, converged, k = np.inf, False, 0
+    for step in range(1, max_iter + 1):  # a loop over outer steps, each vectorized
+        k = step
+        Q = bellman_backup(mdp, V, out=qbuf)
+        max_over_actions(mdp, Q, out=TV)
+        d = TV - V
+        d_max, d_min = float(d.max()), float(d.min())
+        bound, shift = _stop_bound(d_max, d_min, gamma, span)
+        if (gamma < 1.0 and bound <= tol) or (gamma >= 1.0 and max(d_max, -d_min) <= tol):
+            V = TV + shift
+            converged = True
+            if trace:
+                traj.append(V.copy())
+            break
+        a = np.argmax(Q, axis=1)
+        rows = rows_base + a
+        P_pi = mdp._P_eff[rows]
+        R_pi = mdp._R_eff.reshape(-1)[rows]
+        V = TV.copy()
+        for _ in range(m - 1):  # partial evaluation sweeps
+            V = R_pi + gamma * (P_pi @ V)
+        V[mdp.terminal] = 0.0
+        if trace:
+            traj.append(V.copy())
+    return _final(mdp, V, iterations=k, bound=float(bound), converged=converged,
+                  method="modified-policy-iteration",
+                  trace=np.array(traj) if trace else None)
