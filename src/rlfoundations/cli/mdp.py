@@ -1,0 +1,221 @@
+"""``rlf mdp list`` and ``rlf mdp solve``: the tabular half on the command line."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import tyro
+
+ARROWS = {"north": "↑", "up": "↑", "south": "↓", "down": "↓", "east": "→", "right": "→",
+          "west": "←", "left": "←"}
+SMALL = 30  # MDPs with at most this many states also get their Q and A tables
+
+
+@dataclass
+class ListSettings:
+    """List the built-in tabular MDPs."""
+
+    json: bool = False
+    """print one JSON object instead of a table"""
+
+
+@dataclass
+class SolveSettings:
+    """Solve (V*, Q*, greedy policy) or evaluate a policy on a tabular MDP."""
+
+    mdp: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME|FILE")]
+    """a built-in name (see `rlf mdp list`) or the path of a JSON file (format in docs/mdp.md)"""
+    method: Literal["value-iteration", "policy-iteration", "modified-policy-iteration",
+                    "evaluate"] = "value-iteration"
+    """solver; `evaluate` computes V^pi and Q^pi of --policy"""
+    policy: Literal["uniform", "greedy", "softmax"] = "uniform"
+    """policy to evaluate: uniform over available actions, or greedy/softmax of Q*"""
+    temperature: float = 1.0
+    """softmax temperature (> 0) for --policy softmax"""
+    gamma: float | None = None
+    """discount factor; default: the MDP's own"""
+    tol: float = 1e-6
+    """stop when ||V - V*||_inf <= tol is guaranteed (gamma < 1; see docs/mdp.md)"""
+    iterations: int | None = None
+    """run exactly K sweeps (value iteration, evaluate) or at most K policy improvements"""
+    show_trace: bool = False
+    """print V_1 .. V_K (value iteration, iterative evaluation)"""
+    json: bool = False
+    """print one JSON object: V, Q, policy, iterations, residual (and trace)"""
+
+
+def list_main(argv: list[str], prog: str) -> int:
+    from rlfoundations.mdp.examples import EXAMPLES
+
+    settings = tyro.cli(ListSettings, args=argv, prog=prog)
+    if settings.json:
+        print(json.dumps({name: {"states": e.states, "actions": e.actions, "gamma": e.gamma,
+                                 "description": e.description} for name, e in EXAMPLES.items()}))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="built-in MDPs (rlf mdp solve NAME)")
+    for col in ("name", "S", "A", "gamma", "description"):
+        table.add_column(col, justify="right" if col in ("S", "A", "gamma") else "left")
+    for name, e in EXAMPLES.items():
+        table.add_row(name, str(e.states), str(e.actions), f"{e.gamma:g}", e.description)
+    Console().print(table)
+    return 0
+
+
+def _load(spec: str):
+    from rlfoundations.mdp import examples
+    from rlfoundations.mdp.io import load_json
+
+    key = spec.lower().replace("_", "-")
+    if key in examples.EXAMPLES:
+        return examples.make(key)
+    if spec.endswith(".json") or Path(spec).exists():
+        return load_json(spec)
+    raise ValueError(f"unknown MDP {spec!r}: not a built-in name ({', '.join(examples.EXAMPLES)})"
+                     " nor a JSON file")
+
+
+def _solve(s: SolveSettings):
+    from rlfoundations import mdp as M
+
+    if s.tol < 0 or not math.isfinite(s.tol):
+        raise ValueError(f"--tol must be a finite number >= 0, got {s.tol}")
+    if s.iterations is not None and s.iterations < 0:
+        raise ValueError(f"--iterations must be >= 0, got {s.iterations}")
+    model = _load(s.mdp)
+    if s.gamma is not None:
+        model = model.with_gamma(s.gamma)
+    if s.method == "value-iteration":
+        res = M.value_iteration(model, tol=s.tol, trace=s.show_trace, iterations=s.iterations)
+    elif s.method == "policy-iteration":
+        res = M.policy_iteration(model, max_iter=s.iterations or 1000)
+    elif s.method == "modified-policy-iteration":
+        res = M.modified_policy_iteration(model, tol=s.tol, trace=s.show_trace,
+                                          max_iter=s.iterations or 100_000)
+    else:
+        if s.policy == "uniform":
+            pi = M.uniform_policy(model._q_mask)
+        else:
+            Qstar = M.value_iteration(model, tol=s.tol).Q
+            pi = (M.greedy_policy(Qstar) if s.policy == "greedy"
+                  else M.softmax_policy(Qstar, s.temperature))
+        iterative = s.iterations is not None or s.show_trace
+        res = M.policy_evaluation(model, pi, method="iterative" if iterative else "exact",
+                                  tol=s.tol, iterations=s.iterations, trace=s.show_trace)
+    return model, res
+
+
+def _finite(x: np.ndarray) -> list:
+    """A list for JSON with -inf (unavailable actions) as null."""
+    return [None if not np.isfinite(v) else float(v) for v in x.ravel()]
+
+
+def _as_json(model, res, s: SolveSettings) -> str:
+    S, A = model.S, model.A
+    Q = [_finite(row) for row in res.Q]
+    doc = {
+        "mdp": model.name, "gamma": model.gamma, "method": res.method,
+        "states": model.states(), "actions": model.actions(),
+        "V": res.V.tolist(), "Q": Q, "policy": res.policy.tolist(),
+        "iterations": res.iterations, "residual": res.residual,
+        "bound": res.bound if math.isfinite(res.bound) else None,
+        "converged": res.converged,
+    }
+    if s.show_trace and res.trace is not None:
+        doc["trace"] = res.trace.tolist()
+    del S, A
+    return json.dumps(doc, allow_nan=False)
+
+
+def _fmt(x: float) -> str:
+    return "—" if not np.isfinite(x) else f"{x:.4f}"
+
+
+def _action_symbol(model, a: int) -> str:
+    name = model.actions()[a]
+    return ARROWS.get(name, name)
+
+
+def _policy_text(model, pi_row: np.ndarray) -> str:
+    best = np.flatnonzero(pi_row >= pi_row.max() - 1e-12)
+    if np.isclose(pi_row.max(), 1.0):
+        return _action_symbol(model, int(best[0]))
+    return " ".join(f"{_action_symbol(model, a)}:{pi_row[a]:.2f}" for a in
+                    np.flatnonzero(pi_row > 0))
+
+
+def _print_human(model, res, s: SolveSettings) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    bound = "none (gamma = 1)" if not math.isfinite(res.bound) else f"{res.bound:.3g}"
+    con.print(f"[bold]{model.name}[/]: S={model.S}, A={model.A}, gamma={model.gamma:g}; "
+              f"{res.method}: {res.iterations} iteration(s), residual ||TV - V|| = "
+              f"{res.residual:.3g}, bound on ||V - V*|| = {bound}"
+              + ("" if res.converged or s.iterations is not None else "  [red](not converged)"))
+    if model.grid is not None:
+        rows, cols = model.grid
+        for title, cell in (("V", lambda i: f"{res.V[i]:.3f}"),
+                            ("policy", lambda i: "·" if model.terminal[i]
+                             else _policy_text(model, res.policy[i]))):
+            t = Table(title=f"{title} on the {rows}x{cols} grid", show_header=False,
+                      show_lines=True)
+            for _ in range(cols):
+                t.add_column(justify="center")
+            for r in range(rows):
+                t.add_row(*[cell(r * cols + c) for c in range(cols)])
+            con.print(t)
+    if model.grid is None:
+        names = model.states()
+        small = model.S <= SMALL and model.A <= 6
+        t = Table(title="V and policy" + (", Q and A" if small else ""))
+        t.add_column("state")
+        t.add_column("V", justify="right")
+        t.add_column("policy")
+        if small:
+            for a in model.actions():
+                t.add_column(f"Q({a})", justify="right")
+            for a in model.actions():
+                t.add_column(f"A({a})", justify="right")
+        shown = range(model.S) if model.S <= 60 else list(range(50))
+        Adv = res.A
+        for i in shown:
+            row = [names[i], f"{res.V[i]:.4f}",
+                   "terminal" if model.terminal[i] else _policy_text(model, res.policy[i])]
+            if small:
+                row += [_fmt(x) for x in res.Q[i]] + [_fmt(x) for x in Adv[i]]
+            t.add_row(*row)
+        if model.S > 60:
+            t.caption = f"first 50 of {model.S} states; --json prints all"
+        con.print(t)
+    if s.show_trace and res.trace is not None:
+        K = res.trace.shape[0] - 1
+        cols_k = list(range(1, K + 1))
+        if K > 12:
+            cols_k = cols_k[:6] + cols_k[-5:]
+        t = Table(title=f"trace: V_k(s) for k = 1..{K}  (V_0 = 0)")
+        t.add_column("state")
+        for k in cols_k:
+            t.add_column(f"V_{k}", justify="right")
+        for i in (range(model.S) if model.S <= 60 else range(50)):
+            t.add_row(model.states()[i], *[f"{res.trace[k, i]:.4f}" for k in cols_k])
+        con.print(t)
+
+
+def solve_main(argv: list[str], prog: str) -> int:
+    settings = tyro.cli(SolveSettings, args=argv, prog=prog)
+    model, res = _solve(settings)
+    if settings.json:
+        sys.stdout.write(_as_json(model, res, settings) + "\n")
+    else:
+        _print_human(model, res, settings)
+    return 0
