@@ -62,7 +62,9 @@ class SweepOperator:
         n, S = P.shape
         self.shape = (n, S)
         self.nnz = P.nnz
-        self.threads = 1 if P.nnz < PARALLEL_NNZ else (threads or num_threads())
+        if threads is None:
+            threads = 1 if P.nnz < PARALLEL_NNZ else num_threads()
+        self.threads = max(1, min(int(threads), max(n, 1)))
         width = max(1, block_bytes // 8)
         nblocks = max(1, -(-S // width))
         if nblocks == 1:

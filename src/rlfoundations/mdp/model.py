@@ -155,7 +155,8 @@ class TabularMDP:
         off &= ~(ignored & (np.abs(sums) <= ROW_SUM_TOL))
         if off.any():
             row = int(np.flatnonzero(off)[0])
-            extra = " (or 0 for a terminal state or unavailable action)" if ignored[row] else ""
+            extra = ("; an all-zero row is allowed only for a terminal state or an unavailable "
+                     "action") if abs(sums[row]) <= ROW_SUM_TOL else ""
             raise ValueError(f"{self._row_label(row)} sums to {sums[row]:.10g}, not 1 "
                              f"(tolerance {ROW_SUM_TOL:g}){extra}")
 

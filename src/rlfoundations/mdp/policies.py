@@ -67,8 +67,9 @@ def softmax_policy(Q: np.ndarray, temperature: float, mask: np.ndarray | None = 
         raise ValueError(f"temperature must be > 0 (finite), got {temperature!r}; for the limit "
                          "temperature -> 0 use greedy_policy")
     Qm, mask = _prepare(Q, mask)
-    z = (Qm - Qm.max(axis=1, keepdims=True)) / t
-    e = np.where(mask, np.exp(z), 0.0)
+    with np.errstate(over="ignore", invalid="ignore"):  # a gap overflowing to inf -> weight 0
+        z = (Qm - Qm.max(axis=1, keepdims=True)) / t
+        e = np.where(mask, np.exp(z), 0.0)
     return e / e.sum(axis=1, keepdims=True)
 
 
