@@ -53,3 +53,24 @@ def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
                        duration=int(2000 / fps), loop=0)
     atomic_write(path, data)
     return path, total
+
+
+def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
+    """The trained policy of a run directory and its config (nothing is unpickled)."""
+    from rlfoundations.nn import make_policy
+    from rlfoundations.runs import MODEL_FILE, load_modules, read_json
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise NotADirectoryError(f"{run_dir} is not a run directory")
+    config = read_json(run_dir / "config.json")
+    for key in ("env", "activation"):
+        if key not in config:
+            raise ValueError(f"{run_dir / 'config.json'}: missing field {key!r}")
+    envs = make_env(config["env"], 1)
+    policy = make_policy(envs.single_observation_space, envs.single_action_space,
+                         config.get("hidden"), config["activation"],
+                         log_std_init=config.get("log_std_init", 0.0))
+    envs.close()
+    load_modules(run_dir / MODEL_FILE, {"policy": policy})
+    return policy, config

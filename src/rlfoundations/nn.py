@@ -129,7 +129,7 @@ Policy = CategoricalPolicy | GaussianPolicy
 
 def make_policy(observation_space: gym.Space, action_space: gym.Space,
                 hidden: Sequence[int] | None = None, activation: str = "relu",
-                kind: str = "auto") -> Policy:
+                kind: str = "auto", log_std_init: float = 0.0) -> Policy:
     """The policy that fits ``action_space``: Categorical for Discrete, Gaussian for Box.
 
     ``kind`` is "auto", "categorical" or "gaussian"; a kind that does not fit the action
@@ -153,7 +153,8 @@ def make_policy(observation_space: gym.Space, action_space: gym.Space,
                         f"it needs a {fits} policy")
     if fits == "categorical":
         return CategoricalPolicy(obs_dim, int(action_space.n), hidden or (64, 64), activation)
-    return GaussianPolicy(obs_dim, action_space.shape[0], hidden or (64,), activation)
+    return GaussianPolicy(obs_dim, action_space.shape[0], hidden or (64,), activation,
+                          log_std_init)
 
 
 class NumpyActor:

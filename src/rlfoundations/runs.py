@@ -46,19 +46,19 @@ def atomic_write(path: str | Path, data: bytes | str) -> None:
         raise
 
 
-def _clean(obj):
+def clean_json(obj):
     """JSON has no NaN or inf: they become null."""
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
+        return {k: clean_json(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
+        return [clean_json(v) for v in obj]
     return obj
 
 
 def write_json(path: str | Path, obj) -> None:
-    atomic_write(path, json.dumps(_clean(obj), indent=2) + "\n")
+    atomic_write(path, json.dumps(clean_json(obj), indent=2) + "\n")
 
 
 def read_json(path: str | Path) -> dict:

@@ -28,6 +28,9 @@ class TrainSettings:
 
     env: str = "CartPole-v1"
     """Gymnasium environment id."""
+    preset: str | None = None
+    """Preset: an env id of the built-in presets, a JSON file of settings, or 'none'
+    (default: the built-in preset for --env, if there is one)."""
     seed: int = 0
     """Seed of the networks, the action sampling and the envs (env i gets seed + i)."""
     num_envs: int = 1
@@ -148,11 +151,12 @@ def load_preset(cls: type, algo: str, env: str, preset: str | None) -> dict:
     return check_overrides(cls, values, where)
 
 
-def make_settings(cls: type, algo: str, preset: str | None = None, **overrides):
+def make_settings(cls: type, algo: str, **overrides):
     """``cls`` filled from its defaults, then the preset for the env, then ``overrides``."""
-    overrides = check_overrides(cls, overrides, "train()") if overrides else {}
+    overrides = check_overrides(cls, overrides, "settings") if overrides else {}
     env = overrides.get("env", cls.env)
-    values = {**load_preset(cls, algo, env, preset), **overrides}
-    settings = cls(**values)
+    preset_values = load_preset(cls, algo, env, overrides.get("preset"))
+    preset_values.pop("preset", None)
+    settings = cls(**{**preset_values, **overrides})
     settings.validate()
     return settings

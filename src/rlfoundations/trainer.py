@@ -23,7 +23,7 @@ from rlfoundations import __version__
 from rlfoundations.envs import check_env_id, make_env
 from rlfoundations.evaluate import Evaluator
 from rlfoundations.rollout import Collector
-from rlfoundations.runs import MODEL_FILE, ProgressLog, save_modules, write_json
+from rlfoundations.runs import MODEL_FILE, ProgressLog, clean_json, save_modules, write_json
 from rlfoundations.settings import DEFAULT_TARGETS, TrainSettings, make_settings
 
 EPISODE_COLUMNS = ["kind", "env_steps", "wall_s", "episode", "return", "length"]
@@ -44,8 +44,9 @@ def algorithm(algo: str) -> tuple[type, type]:
     return getattr(mod, cls), getattr(mod, settings)
 
 
-def settings_for(algo: str, preset: str | None = None, **overrides) -> TrainSettings:
-    return make_settings(algorithm(algo)[1], algo, preset, **overrides)
+def settings_for(algo: str, **overrides) -> TrainSettings:
+    """The settings of ``algo``: defaults, then the env's preset, then ``overrides``."""
+    return make_settings(algorithm(algo)[1], algo, **overrides)
 
 
 def target_for(env_id: str, target: float | None) -> float | None:
@@ -167,7 +168,7 @@ class Trainer:
             summary["run_dir"] = str(self.run_dir)
             self._save(returns)
             write_json(self.run_dir / "summary.json", summary)
-        return summary
+        return clean_json(summary)
 
     def _save(self, returns: list[float]) -> None:
         from rlfoundations.plots import learning_curve
@@ -220,11 +221,12 @@ def _stderr_console():
     return Console(stderr=True)
 
 
-def train(algo: str = "reinforce", preset: str | None = None, **overrides) -> dict:
+def train(algo: str = "reinforce", **overrides) -> dict:
     """Train ``algo`` with its settings (preset for the env, then ``overrides``); the summary.
 
     Ctrl-C stops the run cleanly: what was done is saved and the summary says
     ``"interrupted": true``.
     """
-    settings = settings_for(algo, preset, **overrides)
-    return Trainer(algo, settings).run()
+    if isinstance(algo, TrainSettings):
+        raise TypeError("train() takes the algorithm's name, e.g. train('ppo', env=...)")
+    return Trainer(algo, settings_for(algo, **overrides)).run()

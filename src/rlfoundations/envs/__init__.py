@@ -38,7 +38,8 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
         return gym.spec(env_id)
     except gym.error.Error as exc:
         raise ValueError(
-            f"unknown environment {env_id!r}: {exc}. Try CartPole-v1 or Pendulum-v1; "
+            f"unknown environment {env_id!r}: {str(exc).rstrip('.')}. "
+            "Try CartPole-v1 or Pendulum-v1; "
             "`python -c \"import gymnasium; gymnasium.pprint_registry()\"` lists them all"
         ) from None
 

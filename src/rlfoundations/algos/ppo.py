@@ -1,0 +1,119 @@
+"""Proximal policy optimization (Schulman et al. 2017), clipped objective.
+
+For each rollout, ``n_epochs`` passes over shuffled minibatches of
+
+    r_t(theta) = pi_theta(a_t|s_t) / pi_theta_old(a_t|s_t)
+    L^CLIP     = - mean_t min(r_t A_t, clip(r_t, 1 - eps, 1 + eps) A_t)
+    L^VF       = mean_t (V_phi(s_t) - R_t)^2      (optionally clipped around V_old)
+    L          = L^CLIP + vf_coef L^VF - ent_coef mean_t H[pi_theta(.|s_t)]
+
+with A_t from GAE(gamma, lambda) (normalized per minibatch), R_t = A_t + V_old(s_t),
+gradient-norm clipping, optional linear annealing of lr and eps, and an optional early
+stop of the epochs once the approximate KL(pi_old || pi) exceeds 1.5 target_kl.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from rlfoundations.algos.actor_critic import ActorCritic, ActorCriticSettings
+from rlfoundations.algos.common import flat, grad_norm
+
+
+def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor,
+                      clip_range: float) -> torch.Tensor:
+    """L^CLIP = - mean min(r A, clip(r, 1 - eps, 1 + eps) A)."""
+    unclipped = ratio * advantages
+    clipped = torch.clamp(ratio, 1.0 - clip_range, 1.0 + clip_range) * advantages
+    return -torch.min(unclipped, clipped).mean()
+
+
+@dataclass
+class PPOSettings(ActorCriticSettings):
+    """PPO; per-environment presets (rlfoundations/presets/ppo.json) are used by default."""
+
+    num_envs: int = 8
+    n_steps: int = 128
+    batch_size: int = 256
+    """Minibatch size."""
+    n_epochs: int = 10
+    """Passes over each rollout."""
+    clip_range: float = 0.2
+    """eps of the clipped ratio."""
+    anneal_clip: bool = False
+    """Decay clip_range linearly to 0 over total_timesteps."""
+    clip_range_vf: float | None = None
+    """Clip V around V_old by this much in the value loss (None: no clipping)."""
+    target_kl: float | None = None
+    """Stop the epochs early when the approximate KL exceeds 1.5 x this (None: never)."""
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("batch_size", "n_epochs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.clip_range > 0:
+            raise ValueError(f"clip_range must be > 0, got {self.clip_range}")
+
+
+class PPO(ActorCritic):
+    metrics = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
+               "grad_norm", "lr", "clip_range")
+
+    def update(self, batch) -> dict[str, float]:
+        s = self.s
+        adv, returns, values = self.advantages(batch)
+        obs, actions, adv_t, ret_t, v_old = flat(batch, adv, returns, values)
+        with torch.no_grad():
+            logp_old, _ = self.policy.log_prob_entropy(obs, actions)
+        frac = max(0.0, 1.0 - self.env_steps / s.total_timesteps)
+        lr = self.lr_now()
+        clip = s.clip_range * frac if s.anneal_clip else s.clip_range
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        m = len(obs)
+        sums = dict.fromkeys(("loss", "pg_loss", "value_loss", "entropy", "approx_kl",
+                              "clip_fraction", "grad_norm"), 0.0)
+        steps = 0
+        stop = False
+        for _ in range(s.n_epochs):
+            perm = torch.randperm(m, generator=self.generator)
+            for start in range(0, m, s.batch_size):
+                idx = perm[start:start + s.batch_size]
+                log_prob, entropy = self.policy.log_prob_entropy(obs[idx], actions[idx])
+                log_ratio = log_prob - logp_old[idx]
+                ratio = log_ratio.exp()
+                a = adv_t[idx]
+                if s.normalize_advantage and len(idx) > 1:
+                    a = (a - a.mean()) / (a.std() + 1e-8)
+                pg_loss = clipped_surrogate(ratio, a, clip)
+                v = self.value(obs[idx])
+                if s.clip_range_vf is not None:
+                    v = v_old[idx] + torch.clamp(v - v_old[idx], -s.clip_range_vf,
+                                                 s.clip_range_vf)
+                value_loss = (v - ret_t[idx]).pow(2).mean()
+                ent = entropy.mean()
+                loss = pg_loss + s.vf_coef * value_loss - s.ent_coef * ent
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                norm = grad_norm(self.params, s.max_grad_norm)
+                self.optimizer.step()
+                with torch.no_grad():
+                    approx_kl = ((ratio - 1.0) - log_ratio).mean().item()
+                    clip_fraction = ((ratio - 1.0).abs() > clip).float().mean().item()
+                for key, val in (("loss", loss), ("pg_loss", pg_loss),
+                                 ("value_loss", value_loss), ("entropy", ent)):
+                    sums[key] += val.item()
+                sums["approx_kl"] += approx_kl
+                sums["clip_fraction"] += clip_fraction
+                sums["grad_norm"] += norm
+                steps += 1
+                if s.target_kl is not None and approx_kl > 1.5 * s.target_kl:
+                    stop = True
+                    break
+            if stop:
+                break
+        self.env_steps += batch.num_steps
+        return {k: v / max(steps, 1) for k, v in sums.items()} | {"lr": lr, "clip_range": clip}

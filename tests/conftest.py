@@ -1,0 +1,47 @@
+"""Shared fixtures: a tiny deterministic env whose every number can be worked by hand."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+
+class CountingEnv(gym.Env):
+    """obs = [t, env_offset]; reward r_t = t + 1; terminates after ``length`` steps.
+
+    With ``terminate=False`` it never terminates and only a TimeLimit ends it (truncation).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, length: int = 3, offset: float = 0.0, terminate: bool = True):
+        self.length, self.offset, self.terminate = length, offset, terminate
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.action_space = gym.spaces.Discrete(2)
+        self.t = 0
+
+    def _obs(self):
+        return np.array([self.t, self.offset], dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        reward = float(self.t)
+        terminated = self.terminate and self.t >= self.length
+        return self._obs(), reward, terminated, False, {}
+
+
+@pytest.fixture
+def counting_env():
+    return CountingEnv
+
+
+@pytest.fixture(autouse=True)
+def _headless(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    monkeypatch.setenv("SDL_AUDIODRIVER", "dummy")

@@ -1,0 +1,114 @@
+import numpy as np
+import pytest
+import torch
+
+from rlfoundations.advantages import discounted_cumsum, discounted_returns, gae, normalize
+
+
+def lesson_returns(rewards, gamma):
+    """The lesson's loop: G = r + gamma G, backwards, inserted at the front."""
+    returns, G = [], 0.0
+    for r in reversed(rewards):
+        G = r + gamma * G
+        returns.insert(0, G)
+    return np.array(returns)
+
+
+def test_discounted_returns_hand_worked():
+    # r = 1, 2, 3 with gamma 0.5: G_2 = 3, G_1 = 2 + 1.5 = 3.5, G_0 = 1 + 1.75 = 2.75
+    r = np.array([[1.0], [2.0], [3.0]])
+    term = np.array([[False], [False], [True]])
+    G = discounted_returns(r, term, np.zeros_like(term), 0.5)
+    np.testing.assert_allclose(G[:, 0], [2.75, 3.5, 3.0])
+    np.testing.assert_allclose(discounted_cumsum(r, 0.5)[:, 0], [2.75, 3.5, 3.0])
+
+
+def test_returns_restart_at_episode_boundaries():
+    # one env, two episodes back to back: (1, 1 | done) then (1, 1, 1 | cut)
+    r = np.ones((5, 1))
+    term = np.array([False, True, False, False, False])[:, None]
+    G = discounted_returns(r, term, np.zeros_like(term), 0.9)
+    np.testing.assert_allclose(G[:, 0], [1.9, 1.0, 2.71, 1.9, 1.0])
+
+
+def test_cumsum_matches_lesson_loop_per_column():
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=(50, 4))
+    lengths = [50, 10, 1, 33]
+    for i, n in enumerate(lengths):
+        r[n:, i] = 0.0
+    G = discounted_cumsum(r, 0.99)
+    for i, n in enumerate(lengths):
+        np.testing.assert_allclose(G[:n, i], lesson_returns(r[:n, i], 0.99), rtol=1e-12)
+
+
+def test_truncation_bootstraps_with_final_value():
+    # three steps of reward 1, truncated; V(final) = 10; gamma 0.5
+    r = np.ones((3, 1))
+    trunc = np.array([False, False, True])[:, None]
+    next_v = np.array([0.0, 0.0, 10.0])[:, None]
+    G = discounted_returns(r, np.zeros_like(trunc), trunc, 0.5, next_values=next_v)
+    # G_2 = 1 + 0.5 * 10 = 6, G_1 = 1 + 3 = 4, G_0 = 1 + 2 = 3
+    np.testing.assert_allclose(G[:, 0], [3.0, 4.0, 6.0])
+    # the same episode terminated instead: no bootstrap
+    G = discounted_returns(r, trunc, np.zeros_like(trunc), 0.5, next_values=next_v)
+    np.testing.assert_allclose(G[:, 0], [1.75, 1.5, 1.0])
+
+
+def test_gae_hand_computed():
+    # gamma 0.5, lambda 0.5, r = (1, 1), V(s0) = 1, V(s1) = 2, V(s2) = 4 (rollout cut, no done)
+    r = np.array([[1.0], [1.0]])
+    values = np.array([[1.0], [2.0]])
+    next_values = np.array([[2.0], [4.0]])
+    no = np.zeros((2, 1), dtype=bool)
+    adv, ret = gae(r, values, next_values, no, no, 0.5, 0.5)
+    # delta_1 = 1 + 0.5*4 - 2 = 1; delta_0 = 1 + 0.5*2 - 1 = 1; A_0 = 1 + 0.25 * 1 = 1.25
+    np.testing.assert_allclose(adv[:, 0], [1.25, 1.0])
+    np.testing.assert_allclose(ret[:, 0], [2.25, 3.0])
+
+
+def test_gae_lambda_one_is_lesson_return_minus_value():
+    rng = np.random.default_rng(1)
+    T = 20
+    r = rng.normal(size=(T, 1))
+    v = rng.normal(size=(T + 1, 1))
+    term = np.zeros((T, 1), dtype=bool)
+    term[-1] = True
+    adv, _ = gae(r, v[:-1], v[1:], term, np.zeros_like(term), 0.97, 1.0)
+    np.testing.assert_allclose(adv[:, 0], lesson_returns(r[:, 0], 0.97) - v[:-1, 0], rtol=1e-10)
+
+
+def test_gae_lambda_zero_is_td_residual():
+    rng = np.random.default_rng(2)
+    r = rng.normal(size=(6, 3))
+    v = rng.normal(size=(7, 3))
+    term = rng.random((6, 3)) < 0.3
+    adv, _ = gae(r, v[:-1], v[1:], term, np.zeros_like(term), 0.9, 0.0)
+    np.testing.assert_allclose(adv, r + 0.9 * v[1:] * (1 - term) - v[:-1])
+
+
+def test_gae_truncation_bootstraps_but_stops_the_trace():
+    # episode truncated at step 0, a new one starts at step 1: A_0 must not see step 1
+    r = np.array([[1.0], [100.0]])
+    values = np.array([[0.0], [0.0]])
+    next_values = np.array([[5.0], [0.0]])
+    trunc = np.array([[True], [False]])
+    adv, _ = gae(r, values, next_values, np.zeros_like(trunc), trunc, 0.9, 0.95)
+    assert adv[0, 0] == pytest.approx(1.0 + 0.9 * 5.0)
+
+
+def test_gae_rejects_lambda_out_of_range():
+    z = np.zeros((1, 1))
+    b = np.zeros((1, 1), dtype=bool)
+    with pytest.raises(ValueError, match="gae_lambda must be in"):
+        gae(z, z, z, b, b, 0.9, 1.5)
+
+
+def test_normalize_matches_lesson_torch_formula():
+    x = np.array([1.0, 2.0, 4.0, 8.0])
+    t = torch.tensor(x)
+    np.testing.assert_allclose(normalize(x), ((t - t.mean()) / (t.std() + 1e-8)).numpy())
+    mask = np.array([True, True, False, True])
+    out = normalize(x, mask)
+    assert out[mask].mean() == pytest.approx(0.0, abs=1e-12)
+    assert out[mask].std(ddof=1) == pytest.approx(1.0, abs=1e-6)

@@ -1,0 +1,120 @@
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rlfoundations.cli import main
+from rlfoundations.evaluate import load_policy
+from rlfoundations.runs import read_json, read_progress
+
+SUMMARY_KEYS = {"algo", "env", "seed", "episodes", "env_steps", "train_wall_s", "solved",
+                "solved_at_env_steps", "solved_at_train_wall_s", "final_eval_mean",
+                "final_eval_std"}
+
+
+def run_cli(capsys, *args):
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_train_reinforce_cartpole_writes_run_dir(tmp_path, capsys):
+    run = tmp_path / "run"
+    code, out, _ = run_cli(capsys, "train", "reinforce", "--episodes", "6", "--quiet",
+                           "--run-dir", str(run), "--eval-every", "50", "--eval-episodes", "3")
+    assert code == 0
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert SUMMARY_KEYS <= summary.keys()
+    assert summary["episodes"] == 6 and summary["algo"] == "reinforce"
+    assert read_json(run / "summary.json") == summary
+    config = read_json(run / "config.json")
+    assert config["lr"] == 1e-3 and config["gamma"] == 0.99 and config["seed"] == 0
+    assert {"rlfoundations", "torch", "gymnasium"} <= config["versions"].keys()
+    episodes = read_progress(run, kind="episode")
+    updates = read_progress(run, kind="update")
+    assert [r["episode"] for r in episodes] == list(range(1, 7))
+    assert sum(r["length"] for r in episodes) == summary["env_steps"]
+    assert episodes[-1]["env_steps"] == summary["env_steps"]
+    assert len(updates) == 6 and all(math.isfinite(r["loss"]) for r in updates)
+    assert all(math.isfinite(r["grad_norm"]) and r["entropy"] > 0 for r in updates)
+    assert read_progress(run, kind="eval")
+    assert (run / "learning_curve.png").stat().st_size > 1000
+    policy, _ = load_policy(run)
+    assert policy.n_actions == 2
+
+
+def test_train_pendulum_uses_gaussian_policy(tmp_path, capsys):
+    run = tmp_path / "pend"
+    code, out, _ = run_cli(capsys, "train", "reinforce", "--env", "Pendulum-v1", "--episodes",
+                           "2", "--quiet", "--run-dir", str(run), "--eval-episodes", "2")
+    assert code == 0
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["env_steps"] == 400  # Pendulum episodes are always 200 steps
+    assert summary["final_eval_mean"] < 0
+    policy, _ = load_policy(run)
+    assert policy.act_dim == 1 and not policy.discrete
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--lr", "0"], "lr must be > 0"),
+    (["--gamma", "1.5"], r"gamma must be in [0, 1]"),
+    (["--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
+    (["--env", "Taxi-v4"], "observations must be a flat Box"),
+])
+def test_train_errors_are_one_line(capsys, args, message):
+    code, _, err = run_cli(capsys, "train", "reinforce", "--no-save", "--quiet", *args)
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("rlf: error:") and message in err
+
+
+def test_eval_and_gif_and_plot(tmp_path, capsys):
+    run = tmp_path / "r"
+    assert main(["train", "reinforce", "--episodes", "3", "--quiet", "--run-dir", str(run),
+                 "--eval-episodes", "2"]) == 0
+    capsys.readouterr()
+    gif = tmp_path / "ep.gif"
+    code, out, _ = run_cli(capsys, "eval", str(run), "--episodes", "3", "--gif", str(gif),
+                           "--json")
+    assert code == 0
+    result = json.loads(out)
+    assert result["episodes"] == 3 and result["min"] <= result["mean"] <= result["max"]
+    assert gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+    png = tmp_path / "curves.png"
+    code, out, _ = run_cli(capsys, "plot", str(run), str(run), "-o", str(png), "--window", "2")
+    assert code == 0 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_eval_missing_run_dir(tmp_path, capsys):
+    code, _, err = run_cli(capsys, "eval", str(tmp_path / "nope"))
+    assert code == 2 and "is not a run directory" in err
+
+
+def test_sigint_leaves_complete_files(tmp_path):
+    run = tmp_path / "interrupted"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rlfoundations", "train", "reinforce", "--episodes", "100000",
+         "--run-dir", str(run), "--quiet", "--eval-every", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    deadline = time.time() + 60
+    while not (run / "progress.csv").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    assert (run / "progress.csv").exists(), "no progress written within 60 s"
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err.decode()
+    summary = json.loads(out.decode().strip().splitlines()[-1])
+    assert summary["interrupted"] is True and summary["episodes"] > 0
+    assert read_json(run / "summary.json") == summary
+    with (run / "progress.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert sum(r["kind"] == "episode" for r in rows) == summary["episodes"]
+    load_policy(run)  # the model file is complete and loads
+    assert not [p for p in Path(run).iterdir() if p.name.endswith(".tmp")]
