@@ -67,6 +67,8 @@ def test_train_pendulum_uses_gaussian_policy(tmp_path, capsys):
     (["--gamma", "1.5"], r"gamma must be in [0, 1]"),
     (["--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
     (["--env", "Taxi-v4"], "observations must be a flat Box"),
+    (["--policy", "gaussian"], "a gaussian policy does not fit the action space Discrete(2)"),
+    (["--env", "Pendulum-v1", "--policy", "categorical"], "categorical policy does not fit"),
 ])
 def test_train_errors_are_one_line(capsys, args, message):
     code, _, err = run_cli(capsys, "train", "reinforce", "--no-save", "--quiet", *args)

@@ -70,7 +70,7 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
     envs = make_env(config["env"], 1)
     policy = make_policy(envs.single_observation_space, envs.single_action_space,
                          config.get("hidden"), config["activation"],
-                         log_std_init=config.get("log_std_init", 0.0))
+                         config.get("policy", "auto"), config.get("log_std_init", 0.0))
     envs.close()
     load_modules(run_dir / MODEL_FILE, {"policy": policy})
     return policy, config

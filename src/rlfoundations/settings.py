@@ -39,6 +39,8 @@ class TrainSettings:
     """Discount factor, in [0, 1]."""
     lr: float = 1e-3
     """Adam learning rate (> 0)."""
+    policy: Literal["auto", "categorical", "gaussian"] = "auto"
+    """Policy family: auto picks Categorical for Discrete actions, Gaussian for Box."""
     hidden: tuple[int, ...] | None = None
     """Hidden layer sizes of the policy (default: 64 64 for Discrete, 64 for Box)."""
     activation: Literal["relu", "tanh"] = "relu"
@@ -110,7 +112,9 @@ def check_overrides(cls: type, values: dict, where: str) -> dict:
             raise ValueError(f"{where}: unknown setting {key!r} for {cls.__name__}; "
                              f"valid: {', '.join(sorted(fields))}")
         if not _type_ok(value, hints[name]):
-            raise TypeError(f"{where}: setting {key!r} must be {hints[name]}, "
+            tp = hints[name]
+            tp_name = tp.__name__ if isinstance(tp, type) else str(tp).replace("typing.", "")
+            raise TypeError(f"{where}: setting {key!r} must be {tp_name}, "
                             f"got {value!r} ({type(value).__name__})")
         out[name] = tuple(value) if isinstance(value, list) else value
     return out

@@ -43,6 +43,8 @@ class ActorCriticSettings(TrainSettings):
     """Hidden sizes of the separate value network."""
     log_std_init: float = 0.0
     """Initial log standard deviation of a Gaussian policy."""
+    reward_scale: float = 1.0
+    """Multiply rewards by this for learning (values, advantages); logged returns stay raw."""
 
     def validate(self) -> None:
         super().validate()
@@ -51,6 +53,8 @@ class ActorCriticSettings(TrainSettings):
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"gae_lambda must be in [0, 1], got {self.gae_lambda}")
+        if not self.reward_scale > 0:
+            raise ValueError(f"reward_scale must be > 0, got {self.reward_scale}")
         if self.max_grad_norm is not None and self.max_grad_norm <= 0:
             raise ValueError(f"max_grad_norm must be > 0 or None, got {self.max_grad_norm}")
 
@@ -64,7 +68,7 @@ class ActorCritic:
                  rng: np.random.Generator):
         self.s = s
         self.policy = make_policy(observation_space, action_space, s.hidden, s.activation,
-                                  log_std_init=s.log_std_init)
+                                  s.policy, s.log_std_init)
         self.value = make_value(self.policy, observation_space.shape[0], s.vf_hidden,
                                 s.activation, s.shared_trunk)
         self.params = unique_parameters(self.policy, self.value)
@@ -91,6 +95,7 @@ class ActorCritic:
     def advantages(self, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """GAE advantages, value targets and V(s_t), each (T, N)."""
         v = values_of(self.value, batch.obs)
-        adv, returns = gae(batch.rewards, v[:-1], v[1:], batch.terminated, batch.truncated,
+        rewards = batch.rewards * self.s.reward_scale
+        adv, returns = gae(rewards, v[:-1], v[1:], batch.terminated, batch.truncated,
                            self.s.gamma, self.s.gae_lambda)
         return adv, returns, v[:-1]

@@ -60,7 +60,7 @@ class PPOSettings(ActorCriticSettings):
 
 class PPO(ActorCritic):
     metrics = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
-               "grad_norm", "lr", "clip_range")
+               "grad_norm", "lr", "clip_range", "epochs_run")
 
     def update(self, batch) -> dict[str, float]:
         s = self.s
@@ -74,22 +74,22 @@ class PPO(ActorCritic):
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         m = len(obs)
-        sums = dict.fromkeys(("loss", "pg_loss", "value_loss", "entropy", "approx_kl",
-                              "clip_fraction", "grad_norm"), 0.0)
+        names = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+        sums = torch.zeros(len(names))
+        norms = 0.0
         steps = 0
-        stop = False
         for _ in range(s.n_epochs):
             perm = torch.randperm(m, generator=self.generator)
             for start in range(0, m, s.batch_size):
                 idx = perm[start:start + s.batch_size]
-                log_prob, entropy = self.policy.log_prob_entropy(obs[idx], actions[idx])
-                log_ratio = log_prob - logp_old[idx]
+                o, a, lp_old, adv_mb = obs[idx], actions[idx], logp_old[idx], adv_t[idx]
+                log_prob, entropy = self.policy.log_prob_entropy(o, a)
+                log_ratio = log_prob - lp_old
                 ratio = log_ratio.exp()
-                a = adv_t[idx]
                 if s.normalize_advantage and len(idx) > 1:
-                    a = (a - a.mean()) / (a.std() + 1e-8)
-                pg_loss = clipped_surrogate(ratio, a, clip)
-                v = self.value(obs[idx])
+                    adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
+                pg_loss = clipped_surrogate(ratio, adv_mb, clip)
+                v = self.value(o)
                 if s.clip_range_vf is not None:
                     v = v_old[idx] + torch.clamp(v - v_old[idx], -s.clip_range_vf,
                                                  s.clip_range_vf)
@@ -98,22 +98,21 @@ class PPO(ActorCritic):
                 loss = pg_loss + s.vf_coef * value_loss - s.ent_coef * ent
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                norm = grad_norm(self.params, s.max_grad_norm)
+                norms += grad_norm(self.params, s.max_grad_norm)
                 self.optimizer.step()
-                with torch.no_grad():
-                    approx_kl = ((ratio - 1.0) - log_ratio).mean().item()
-                    clip_fraction = ((ratio - 1.0).abs() > clip).float().mean().item()
-                for key, val in (("loss", loss), ("pg_loss", pg_loss),
-                                 ("value_loss", value_loss), ("entropy", ent)):
-                    sums[key] += val.item()
-                sums["approx_kl"] += approx_kl
-                sums["clip_fraction"] += clip_fraction
-                sums["grad_norm"] += norm
                 steps += 1
-                if s.target_kl is not None and approx_kl > 1.5 * s.target_kl:
-                    stop = True
+                with torch.no_grad():
+                    approx_kl = ((ratio - 1.0) - log_ratio).mean()
+                    clip_fraction = ((ratio - 1.0).abs() > clip).float().mean()
+                    sums += torch.stack([loss, pg_loss, value_loss, ent, approx_kl,
+                                         clip_fraction])
+                if s.target_kl is not None and approx_kl.item() > 1.5 * s.target_kl:
                     break
-            if stop:
-                break
+            else:
+                continue
+            break  # the target KL was exceeded: no more epochs
         self.env_steps += batch.num_steps
-        return {k: v / max(steps, 1) for k, v in sums.items()} | {"lr": lr, "clip_range": clip}
+        means = (sums / max(steps, 1)).tolist()
+        return dict(zip(names, means, strict=True)) | {
+            "grad_norm": norms / max(steps, 1), "lr": lr, "clip_range": clip, "epochs_run":
+            steps / max(1, -(-m // s.batch_size))}

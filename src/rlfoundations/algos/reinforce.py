@@ -72,7 +72,8 @@ class Reinforce:
     def __init__(self, s: ReinforceSettings, observation_space, action_space,
                  rng: np.random.Generator):
         self.s = s
-        self.policy = make_policy(observation_space, action_space, s.hidden, s.activation)
+        self.policy = make_policy(observation_space, action_space, s.hidden, s.activation,
+                                  s.policy)
         self.optimizer = adam(self.policy.parameters(), s.lr)
         self.value = None
         if s.baseline == "value":

@@ -25,8 +25,7 @@ def _main(algo: str, argv: list[str], prog: str) -> int:
     # The preset for --env (or --preset) supplies the defaults the options then override.
     early = {k: v for k, v in (("env", _scan(argv, "--env")),
                                ("preset", _scan(argv, "--preset"))) if v is not None}
-    wants_help = "-h" in argv or "--help" in argv
-    defaults = settings_for(algo, **early) if not wants_help else cls(**early)
+    defaults = settings_for(algo, **early)
     settings = tyro.cli(cls, args=argv, prog=prog, default=defaults,
                         description=(cls.__doc__ or "").strip())
     settings.validate()

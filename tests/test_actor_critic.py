@@ -1,0 +1,115 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from rlfoundations import train
+from rlfoundations.algos.ppo import clipped_surrogate
+from rlfoundations.envs.serial import SerialVectorEnv
+from rlfoundations.rollout import Collector
+from rlfoundations.settings import load_preset
+from rlfoundations.trainer import algorithm, settings_for
+from tests.conftest import CountingEnv
+
+
+def test_clipped_surrogate_known_ratios():
+    ratio = torch.tensor([0.5, 1.0, 1.5, 0.5, 1.5])
+    adv = torch.tensor([1.0, 1.0, 1.0, -1.0, -1.0])
+    # min(r A, clip(r, 0.8, 1.2) A): 0.5 (unclipped smaller), 1.0, 1.2 (clipped),
+    # -0.8 (clipped is smaller), -1.5 (unclipped smaller)
+    expected = -torch.tensor([0.5, 1.0, 1.2, -0.8, -1.5]).mean()
+    torch.testing.assert_close(clipped_surrogate(ratio, adv, 0.2), expected)
+
+
+def test_clipped_surrogate_gradient_vanishes_outside_the_clip():
+    ratio = torch.tensor([1.5, 0.5], requires_grad=True)
+    clipped_surrogate(ratio, torch.tensor([1.0, -1.0]), 0.2).backward()
+    # r = 1.5 with A > 0 and r = 0.5 with A < 0: both clipped, no gradient
+    torch.testing.assert_close(ratio.grad, torch.zeros(2))
+
+
+class ConstantValue(torch.nn.Module):
+    def __init__(self, c):
+        super().__init__()
+        self.c = c
+
+    def forward(self, obs):
+        return torch.full(obs.shape[:-1], self.c)
+
+
+@pytest.mark.parametrize("terminate", [False, True])
+def test_truncation_bootstraps_on_a_tiny_env(terminate):
+    """Rewards 1, 2, 3; V = 10 everywhere; gamma 0.5, lambda 1. Truncated after 3 steps:
+    A_2 = 3 + 0.5 * 10 - 10 = -2, A_1 = 2 + 0.5 * 8 - 10 = -4, A_0 = 1 + 0.5 * 6 - 10 = -6.
+    Terminated after 3 steps: G = (2.75, 3.5, 3) and A = G - 10."""
+    def thunk():
+        if terminate:
+            return CountingEnv(length=3)
+        return gym.wrappers.TimeLimit(CountingEnv(terminate=False), 3)
+
+    algo, settings_cls = algorithm("a2c")
+    s = settings_cls(env="CartPole-v1", num_envs=1, n_steps=4, gamma=0.5, gae_lambda=1.0)
+    envs = SerialVectorEnv([thunk])
+    agent = algo(s, envs.single_observation_space, envs.single_action_space,
+                 np.random.default_rng(0))
+    agent.value = ConstantValue(10.0)
+    batch = Collector(envs, agent.actor, seed=0).steps(4)
+    adv, returns, values = agent.advantages(batch)
+    expected = [-7.25, -6.5, -7.0] if terminate else [-6.0, -4.0, -2.0]
+    np.testing.assert_allclose(adv[:3, 0], expected)
+    assert not batch.valid[3, 0]  # the autoreset step
+
+
+def test_presets_are_used_by_default_and_overridable():
+    s = settings_for("ppo", env="CartPole-v1")
+    assert (s.num_envs, s.n_steps, s.batch_size) == (8, 32, 256)
+    assert settings_for("ppo", env="CartPole-v1", n_steps=64).n_steps == 64
+    assert settings_for("ppo", env="CartPole-v1", preset="none").n_steps == 128
+    assert settings_for("ppo", env="Pendulum-v1").gamma == 0.9
+
+
+def test_user_preset_file_is_validated(tmp_path):
+    cls = algorithm("ppo")[1]
+    good = tmp_path / "good.json"
+    good.write_text('{"n_steps": 16, "hidden": [32, 32], "target_kl": null}')
+    assert load_preset(cls, "ppo", "CartPole-v1", str(good)) == {
+        "n_steps": 16, "hidden": (32, 32), "target_kl": None}
+    bad_key = tmp_path / "bad_key.json"
+    bad_key.write_text('{"n_step": 16}')
+    with pytest.raises(ValueError, match="unknown setting 'n_step'"):
+        load_preset(cls, "ppo", "CartPole-v1", str(bad_key))
+    bad_type = tmp_path / "bad_type.json"
+    bad_type.write_text('{"n_steps": "many"}')
+    with pytest.raises(TypeError, match="setting 'n_steps' must be int"):
+        load_preset(cls, "ppo", "CartPole-v1", str(bad_type))
+    not_json = tmp_path / "x.json"
+    not_json.write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_preset(cls, "ppo", "CartPole-v1", str(not_json))
+    with pytest.raises(FileNotFoundError, match="neither a file nor a built-in"):
+        load_preset(cls, "ppo", "CartPole-v1", str(tmp_path / "missing.json"))
+
+
+@pytest.mark.parametrize("algo", ["a2c", "ppo"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_short_runs_on_both_envs(algo, shared):
+    for env in ("CartPole-v1", "Pendulum-v1"):
+        r = train(algo, env=env, total_timesteps=2048, save=False, quiet=True,
+                  eval_episodes=2, shared_trunk=shared)
+        assert r["env_steps"] >= 2048 and np.isfinite(r["final_eval_mean"])
+
+
+def test_shared_trunk_shares_parameters():
+    algo, settings_cls = algorithm("ppo")
+    s = settings_cls(shared_trunk=True)
+    space = gym.spaces.Box(-1, 1, (4,), np.float32)
+    agent = algo(s, space, gym.spaces.Discrete(2), np.random.default_rng(0))
+    assert agent.policy.net[0].weight is agent.value.net[0].weight
+    n_policy = sum(p.numel() for p in agent.policy.parameters())
+    assert sum(p.numel() for p in agent.params) == n_policy + 64 + 1  # plus the value head
+
+
+def test_ppo_cartpole_solves_with_no_flags():
+    """Learning test: the CartPole preset reaches a 20-episode evaluation of 475."""
+    r = train("ppo", env="CartPole-v1", seed=0, stop_when_solved=True, save=False, quiet=True)
+    assert r["solved"] and r["final_eval_mean"] >= 475, r
