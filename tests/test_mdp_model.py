@@ -59,10 +59,16 @@ def test_sweep_operator_blocks_and_threads_match_scipy():
     rng = np.random.default_rng(0)
     P = sp.random(600, 150, density=0.05, random_state=1, format="csr")
     x = rng.standard_normal(150)
-    for kwargs in ({}, {"threads": 2}, {"threads": 3, "block_bytes": 8 * 16}):
+    for kwargs in ({}, {"threads": 2}, {"threads": 3, "block_bytes": 8 * 16, "blocked": True}):
         op = SweepOperator(P, **kwargs)
         np.testing.assert_allclose(op.matvec(x), P @ x, atol=1e-12)
-    assert SweepOperator(P, threads=3, block_bytes=8 * 16).nblocks == 10
+    assert SweepOperator(P, threads=3, block_bytes=8 * 16, blocked=True).nblocks == 10
+    auto = SweepOperator(P, block_bytes=8 * 16)
+    for _ in range(SweepOperator.AUTO_BLOCK_AFTER):
+        auto.matvec(x)
+    assert auto.nblocks == 1  # short solves never pay for the blocked copy
+    np.testing.assert_allclose(auto.matvec(x), P @ x, atol=1e-12)
+    assert auto.nblocks == 10
 
 
 # -------------------------------------------------------------- validation

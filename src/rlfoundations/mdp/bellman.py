@@ -6,12 +6,12 @@
 
 The kernel. ``P @ V`` with P in CSR (S*A, S) is bound by the random gather of V(s') once V
 no longer fits in a core's L2 cache (about 2 GB/s with plain scipy on a random MDP of 1M
-states). :class:`SweepOperator` therefore splits P into column blocks whose slice of V fits
-in L2 (stored as one CSR matrix with rows (block, s*A+a) and block-local columns), and splits
-the rows over threads; scipy's ``csr_matvec`` releases the GIL, so the threads run in
-parallel. Each block accumulates into the same output: out(s*A+a) += P_b(.|s,a) . V_b.
-Small models use a single block and a single thread. There is no Python loop over states:
-the loops run over blocks and threads only.
+states). :class:`SweepOperator` splits the rows over threads (scipy's ``csr_matvec``
+releases the GIL, so the threads run in parallel) and, for a large S on a long solve, splits
+P into column blocks whose slice of V fits in L2 (stored as one CSR matrix with rows
+(block, s*A+a) and block-local columns); each block accumulates into the same output,
+out(s*A+a) += P_b(.|s,a) . V_b. Small models use a single block and a single thread.
+There is no Python loop over states: the loops run over blocks and threads only.
 """
 
 from __future__ import annotations
@@ -22,10 +22,11 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import scipy.sparse as sp
 
-try:  # scipy's in-place y += A x kernel (releases the GIL); public fallback below
+try:  # scipy's C++ kernels: in-place y += A x (releases the GIL), COO -> CSR counting sort
+    from scipy.sparse._sparsetools import coo_tocsr as _coo_tocsr
     from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
-except ImportError:  # pragma: no cover - scipy internals moved
-    _csr_matvec = None
+except ImportError:  # pragma: no cover - scipy internals moved; public fallbacks below
+    _csr_matvec = _coo_tocsr = None
 
 L2_BYTES = 1 << 20  # target bytes of V per column block (half of a 2 MiB L2)
 PARALLEL_NNZ = 200_000  # below this, one thread
@@ -50,58 +51,85 @@ def _pool(n: int) -> ThreadPoolExecutor:
     return _POOL
 
 
-class SweepOperator:
-    """y = P @ x for a CSR P of shape (n, S), column-blocked and threaded.
+def _column_blocks(P: sp.csr_matrix, width: int, nblocks: int):
+    """CSR arrays of the (nblocks*n, width) matrix whose row b*n + r is row r of P restricted
+    to columns [b*width, (b+1)*width), in local column numbers. One counting sort, O(nnz)."""
+    n = P.shape[0]
+    big = nblocks * n >= 2**31 - 1 or P.nnz >= 2**31 - 1
+    itype = np.int64 if big else np.int32
+    shift = width.bit_length() - 1  # width is a power of two
+    rows = np.repeat(np.arange(n, dtype=itype), np.diff(P.indptr))
+    bid = np.right_shift(P.indices, shift).astype(itype, copy=False)
+    cols = np.bitwise_and(P.indices, width - 1).astype(itype, copy=False)
+    bid *= n
+    bid += rows  # the new row id, b*n + r
+    del rows
+    if _coo_tocsr is None:  # pragma: no cover
+        m = sp.csr_matrix((P.data, (bid, cols)), shape=(nblocks * n, width))
+        return m.indptr, m.indices, m.data
+    indptr = np.empty(nblocks * n + 1, dtype=itype)
+    indices = np.empty(P.nnz, dtype=itype)
+    data = np.empty(P.nnz)
+    _coo_tocsr(nblocks * n, width, P.nnz, bid, cols, P.data, indptr, indices, data)
+    return indptr, indices, data
 
-    Build cost O(nnz) (one stable radix sort of the block ids). Memory: a second copy of
-    P's indices and data, plus one row pointer per (block, row).
+
+class SweepOperator:
+    """y = P @ x for a CSR P of shape (n, S), threaded over rows, column-blocked when large.
+
+    Plain mode runs scipy's kernel on P's own arrays, its rows split over threads. When S
+    is too large for V to sit in L2 (``nblocks > 1``), the column-blocked copy is built
+    after ``AUTO_BLOCK_AFTER`` mat-vecs (``blocked=None``, the default; it costs about as
+    much as that many plain sweeps, so short solves never pay for it), at once
+    (``blocked=True``) or never (``blocked=False``). Build cost O(nnz), one counting sort;
+    memory: a second copy of P's indices and data, plus one row pointer per (block, row).
     """
 
+    AUTO_BLOCK_AFTER = 8
+
     def __init__(self, P: sp.csr_matrix, threads: int | None = None,
-                 block_bytes: int = L2_BYTES) -> None:
+                 block_bytes: int = L2_BYTES, blocked: bool | None = None) -> None:
         n, S = P.shape
         self.shape = (n, S)
         self.nnz = P.nnz
+        self._P = P
         if threads is None:
             threads = 1 if P.nnz < PARALLEL_NNZ else num_threads()
         self.threads = max(1, min(int(threads), max(n, 1)))
-        width = max(1, block_bytes // 8)
-        nblocks = max(1, -(-S // width))
-        if nblocks == 1:
-            width = S
-            indptr, indices, data = P.indptr, P.indices, P.data
-        else:
-            bid = (P.indices // width).astype(np.int16 if nblocks < 2**15 else np.int32)
-            order = np.argsort(bid, kind="stable")  # radix sort: keeps rows in order per block
-            rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(P.indptr))
-            counts = np.bincount(bid.astype(np.int64) * n + rows, minlength=nblocks * n)
-            del rows
-            indptr = np.zeros(nblocks * n + 1, dtype=np.int64)
-            np.cumsum(counts, out=indptr[1:])
-            del counts
-            if indptr[-1] < 2**31 - 1:
-                indptr = indptr.astype(np.int32)
-            indices = (P.indices[order] - bid[order].astype(P.indices.dtype) * width)
-            indices = indices.astype(P.indices.dtype, copy=False)
-            data = P.data[order]
-            del order, bid
-        self.width, self.nblocks = width, nblocks
-        self.indptr, self.indices, self.data = indptr, indices, data
+        width = 1 << max(0, int(block_bytes // 8).bit_length() - 1)  # a power of two
+        self.nblocks_wanted = max(1, -(-S // width))
+        self._width = width
+        self.calls = 0
+        self._auto = blocked is None and self.nblocks_wanted > 1
+        self._set_arrays(P.indptr, P.indices, P.data, S, 1)
+        if blocked and self.nblocks_wanted > 1:
+            self.block()
         cuts = np.linspace(0, n, self.threads + 1).astype(np.int64)
         self._rows = [(int(cuts[i]), int(cuts[i + 1])) for i in range(self.threads)]
-        self._xpad = np.zeros(nblocks * width)
+
+    def _set_arrays(self, indptr, indices, data, width, nblocks) -> None:
+        self.indptr, self.indices, self.data = indptr, indices, data
+        self.width, self.nblocks = width, nblocks
+        self._xpad = np.zeros(nblocks * width) if nblocks > 1 else None
+
+    def block(self) -> None:
+        """Build the column-blocked layout now (no-op if V already fits in L2)."""
+        self._auto = False
+        if self.nblocks_wanted > 1 and self.nblocks == 1:
+            arrays = _column_blocks(self._P, self._width, self.nblocks_wanted)
+            self._set_arrays(*arrays, self._width, self.nblocks_wanted)
 
     def bytes_per_matvec(self) -> int:
         """Bytes a mat-vec must move at least: P's data and indices, row pointers, x, y."""
         n, S = self.shape
-        return self.nnz * (self.data.itemsize + self.indices.itemsize) + (n + 1) * 4 + \
-            n * 8 + S * 8
+        P = self._P
+        return self.nnz * (P.data.itemsize + P.indices.itemsize) + (n + 1) * 4 + n * 8 + S * 8
 
     def _run_rows(self, r0: int, r1: int, x: np.ndarray, y: np.ndarray) -> None:
         yr = y[r0:r1]
         yr[:] = 0.0
         n, w = self.shape[0], self.width
-        for b in range(self.nblocks):
+        for b in range(self.nblocks):  # a loop over column blocks
             lo = b * n
             ptr = self.indptr[lo + r0: lo + r1 + 1]
             xb = x[b * w:(b + 1) * w]
@@ -114,6 +142,9 @@ class SweepOperator:
     def matvec(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """out = P @ x, shape (n,)."""
         n, S = self.shape
+        self.calls += 1
+        if self._auto and self.calls > self.AUTO_BLOCK_AFTER:
+            self.block()
         if out is None:
             out = np.empty(n)
         if self.nblocks > 1:

@@ -236,6 +236,12 @@ class TabularMDP:
     def P_pi(self, policy: np.ndarray) -> sp.csr_matrix:
         """P_pi(s'|s) = sum_a pi(a|s) P(s'|s,a), CSR (S, S); terminal rows are zero. O(nnz)."""
         S, A = self.S, self.A
+        pi = np.asarray(policy, dtype=np.float64)
+        actions = np.argmax(pi, axis=1)
+        if np.array_equal(pi[np.arange(S), actions], np.ones(S)):  # deterministic: pick rows
+            out = self._P_eff[np.arange(S) * A + actions]
+            out.eliminate_zeros()
+            return out
         Pi = sp.csr_matrix(
             (np.asarray(policy, dtype=np.float64).ravel(), np.arange(S * A),
              np.arange(0, S * A + 1, A)), shape=(S, S * A))

@@ -44,7 +44,7 @@ from .bellman import SweepOperator, advantage, bellman_backup, max_over_actions,
 from .model import TabularMDP
 from .policies import greedy_policy, uniform_policy
 
-DIRECT_SOLVE_MAX_S = 5_000  # above this (and gamma < 1) exact evaluation uses GMRES
+DIRECT_SOLVE_MAX_S = 500  # above this (and gamma < 1) exact evaluation uses GMRES (LU fill-in)
 
 
 @dataclass
@@ -146,13 +146,16 @@ def _episodic_pins(mdp: TabularMDP, P_pi: sp.csr_matrix, R_pi: np.ndarray) -> np
 
 
 def _solve_linear(M: sp.csr_matrix, b: np.ndarray, direct: bool) -> np.ndarray:
-    """Solve M V = b: sparse LU (direct) or GMRES to a relative residual of 1e-13."""
-    if direct:
+    """Solve M V = b: sparse LU (direct) or GMRES to ||M V - b||_2 <= 1e-12 ||b||_2.
+
+    GMRES's error then obeys ||V - V^pi||_inf <= ||M V - b||_inf / (1 - gamma), reported as
+    the result's bound. It falls back to LU if GMRES stalls.
+    """
+    if direct or not np.any(b):
+        return spla.spsolve(M.tocsc(), b) if np.any(b) else np.zeros_like(b)
+    x, info = spla.gmres(M, b, rtol=1e-12, atol=0.0, restart=50, maxiter=40)
+    if info != 0:  # pragma: no cover - GMRES stalled (slowly mixing chain, gamma near 1)
         return spla.spsolve(M.tocsc(), b)
-    scale = max(float(np.max(np.abs(b), initial=0.0)), 1e-300)
-    x, info = spla.gmres(M, b, rtol=1e-13, atol=1e-14 * scale, restart=60, maxiter=200)
-    if info != 0 or np.max(np.abs(M @ x - b), initial=0.0) > 1e-9 * scale:
-        return spla.spsolve(M.tocsc(), b)  # pragma: no cover - GMRES stalled
     return x
 
 
