@@ -173,7 +173,9 @@ def policy_evaluation(
 ) -> SolveResult:
     """V^pi and Q^pi of a stochastic policy pi(a|s) given as an (S, A) array.
 
-        V^pi(s) = sum_a pi(a|s) sum_s' P(s'|s,a) [R(s,a) + gamma V^pi(s')]
+        V^pi(s) = E_pi[ sum_t gamma^t R(s_t, a_t) | s_0 = s ]                  (lesson 71.3)
+                = sum_a pi(a|s) sum_s' P(s'|s,a) [R(s,a) + gamma V^pi(s')]     (lesson 71.4)
+        Q^pi(s,a) = R(s,a) + gamma sum_s' P(s'|s,a) V^pi(s')
 
     method="exact": the sparse linear solve (I - gamma P_pi) V = R_pi (LU for small S or
     gamma = 1, else GMRES to a relative residual of 1e-13). method="iterative": synchronous
