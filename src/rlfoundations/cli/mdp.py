@@ -158,9 +158,10 @@ def _print_human(model, res, s: SolveSettings) -> None:
 
     con = Console()
     bound = "none (gamma = 1)" if not math.isfinite(res.bound) else f"{res.bound:.3g}"
+    target = "V^pi" if res.method.startswith("evaluate") else "V*"
     con.print(f"[bold]{model.name}[/]: S={model.S}, A={model.A}, gamma={model.gamma:g}; "
               f"{res.method}: {res.iterations} iteration(s), residual ||TV - V|| = "
-              f"{res.residual:.3g}, bound on ||V - V*|| = {bound}"
+              f"{res.residual:.3g}, bound on ||V - {target}|| = {bound}"
               + ("" if res.converged or s.iterations is not None else "  [red](not converged)"))
     if model.grid is not None:
         rows, cols = model.grid
