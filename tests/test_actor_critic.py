@@ -113,3 +113,10 @@ def test_ppo_cartpole_solves_with_no_flags():
     """Learning test: the CartPole preset reaches a 20-episode evaluation of 475."""
     r = train("ppo", env="CartPole-v1", seed=0, stop_when_solved=True, save=False, quiet=True)
     assert r["solved"] and r["final_eval_mean"] >= 475, r
+
+
+def test_ppo_pendulum_reaches_minus_250_within_budget():
+    """Learning test: the Pendulum preset reaches a 20-episode evaluation of -250 in 60k steps."""
+    r = train("ppo", env="Pendulum-v1", seed=0, total_timesteps=60_000, target=-250.0,
+              stop_when_solved=True, save=False, quiet=True)
+    assert r["solved"] and r["final_eval_mean"] >= -250, r

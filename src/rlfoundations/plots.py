@@ -24,7 +24,8 @@ def moving_average(x, window: int = 50) -> np.ndarray:
     return (c[i] - c[lo]) / (i - lo)
 
 
-def _save(fig, path: str | Path) -> Path:
+def save_figure(fig, path: str | Path) -> Path:
+    """Write ``fig`` as a PNG, atomically, and close it."""
     import io
 
     buf = io.BytesIO()
@@ -46,7 +47,7 @@ def learning_curve(returns, path: str | Path, window: int = 50, title: str = "",
     ax.set_ylabel("Total reward")
     ax.set_title(title)
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def overlay(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
@@ -59,4 +60,4 @@ def overlay(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
     ax.set_ylabel(f"Return ({window}-episode average)")
     ax.set_title(title)
     ax.legend(fontsize="small")
-    return _save(fig, path)
+    return save_figure(fig, path)

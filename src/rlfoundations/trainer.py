@@ -144,7 +144,8 @@ class Trainer:
                     if s.stop_when_solved and solved_at[0] is not None:
                         break
                 progress.update(episodes, env_steps, train_s, returns, last_eval[0])
-                if self.run_dir and time.perf_counter() - last_flush > FLUSH_EVERY_S:
+                if self.run_dir and (updates == 1
+                                     or time.perf_counter() - last_flush > FLUSH_EVERY_S):
                     self.log.flush()
                     last_flush = time.perf_counter()
             if not (s.stop_when_solved and solved_at[0] is not None):

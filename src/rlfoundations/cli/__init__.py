@@ -26,6 +26,14 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("eval",): ("rlfoundations.cli.evaluate:main", "evaluate a saved run (and record a GIF)"),
     ("plot",): ("rlfoundations.cli.plot:main", "overlay the learning curves of runs"),
     ("demo",): ("rlfoundations.cli.demo:main", "the main job: train CartPole until solved"),
+    ("experiment", "variance"): (
+        "rlfoundations.cli.experiment:variance_main",
+        "exercise 2: REINFORCE with and without return normalization, many seeds"),
+    ("experiment", "gradient-variance"): (
+        "rlfoundations.cli.experiment:gradient_main",
+        "measure the variance of policy-gradient estimators"),
+    ("sweep",): ("rlfoundations.cli.experiment:sweep_main",
+                 "a grid of settings x seeds, local or on Ray"),
 }
 
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError)

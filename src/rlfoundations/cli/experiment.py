@@ -1,0 +1,175 @@
+"""``rlf experiment variance|gradient-variance`` and ``rlf sweep ALGO``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import tyro
+from rich.console import Console
+from rich.table import Table
+
+
+def _fmt_summary(d: dict) -> str:
+    return f"{d['mean']:.1f} [{d['ci_low']:.1f}, {d['ci_high']:.1f}]"
+
+
+def variance_main(argv: list[str], prog: str) -> int:
+    from rlfoundations.experiments.variance import VarianceSettings, run
+
+    s = tyro.cli(VarianceSettings, args=argv, prog=prog)
+    s.validate()
+    result = run(s)
+    console = Console()
+    table = Table(title=f"REINFORCE on {s.env}, {s.seeds} seeds x {s.episodes} episodes")
+    for col in ("returns", f"final (last {s.last}) mean [95% CI]", "IQM", "std across seeds",
+                "all episodes mean [95% CI]"):
+        table.add_column(col, justify="right")
+    for arm, r in result["arms"].items():
+        f, a = r["final"], r["auc"]
+        table.add_row(arm, _fmt_summary(f), f"{f['iqm']:.1f}", f"{f['std']:.1f}", _fmt_summary(a))
+    console.print(table)
+    c = result["comparison_final"]
+    console.print(f"final: normalized - raw = {c['mean_difference']:.1f}; Welch p = "
+                  f"{c['welch_p']:.3g}, Mann-Whitney p = {c['mannwhitney_p']:.3g}, paired "
+                  f"Wilcoxon p = {c['wilcoxon_p']:.3g}, Levene (equal spread) p = "
+                  f"{c['levene_p']:.3g}, Cohen's d = {c['cohens_d']:.2f}")
+    if "gradient_probe" in result:
+        _print_probe(console, result["gradient_probe"], "at the initial policy")
+    console.print(f"curves: {result['plot']}; numbers: {s.out}/variance.json")
+    return 0
+
+
+def _print_probe(console: Console, probe: dict, where: str) -> None:
+    ep = probe["_episodes"]
+    table = Table(title=f"policy-gradient estimators {where} ({ep['count']} episodes, mean "
+                  f"return {ep['mean_return']:.1f})")
+    for col in ("estimator", "||E g||", "E||g - E g||^2", "relative variance", "mean cosine"):
+        table.add_column(col, justify="right")
+    for name, r in probe.items():
+        if not name.startswith("_"):
+            table.add_row(name, f"{r['mean_norm']:.3g}", f"{r['total_variance']:.3g}",
+                          f"{r['relative_variance']:.3g}", f"{r['mean_cosine']:.3f}")
+    console.print(table)
+
+
+@dataclass
+class ProbeSettings:
+    """Measure the variance of policy-gradient estimators at fixed parameters."""
+
+    env: str = "CartPole-v1"
+    """Gymnasium environment id."""
+    episodes: int = 128
+    """Episodes sampled (one gradient per episode per estimator)."""
+    seed: int = 0
+    """Seed of the fresh policy and of the episodes."""
+    gamma: float = 0.99
+    """Discount factor."""
+    run_dir: str | None = None
+    """Probe this run's trained policy instead of a fresh one."""
+    json: bool = False
+    """Print the numbers as one JSON object."""
+
+
+def gradient_main(argv: list[str], prog: str) -> int:
+    from rlfoundations.evaluate import load_policy
+    from rlfoundations.experiments.gradient_probe import probe
+
+    s = tyro.cli(ProbeSettings, args=argv, prog=prog)
+    policy, env = None, s.env
+    if s.run_dir:
+        policy, config = load_policy(s.run_dir)
+        env = config["env"]
+    result = probe(env, s.episodes, s.seed, s.gamma, policy)
+    if s.json:
+        print(json.dumps(result))
+    else:
+        _print_probe(Console(), result, f"on {env}" + (f" ({s.run_dir})" if s.run_dir else ""))
+    return 0
+
+
+@dataclass
+class SweepSettings:
+    """A grid of settings x seeds; local processes by default, Ray with --backend ray."""
+
+    algo: tyro.conf.Positional[Literal["reinforce", "a2c", "ppo"]]
+    """The algorithm."""
+    grid: list[str] = field(default_factory=list)
+    """An axis KEY=V1,V2,... (repeatable); values are JSON (true, 0.001, [64,64]) or text."""
+    set: list[str] = field(default_factory=list)
+    """A fixed setting KEY=VALUE for every run (repeatable)."""
+    seeds: int = 3
+    """Seeds per configuration (0 .. seeds-1)."""
+    workers: int = 2
+    """Runs in parallel."""
+    backend: Literal["local", "ray"] = "local"
+    """local processes, or a Ray cluster."""
+    ray_address: str | None = None
+    """Address of an existing Ray cluster (default: start a local one)."""
+    out: str = "sweeps/sweep"
+    """Output folder: one run directory per job, and sweep.json."""
+
+
+def _split_top(text: str) -> list[str]:
+    """Split on commas that are not inside brackets: "1,[64,64]" -> ["1", "[64,64]"]."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        depth += ch in "[{"
+        depth -= ch in "]}"
+        if ch == "," and depth == 0:
+            parts.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    return [*parts, cur]
+
+
+def _value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _pair(item: str, flag: str) -> tuple[str, str]:
+    if "=" not in item:
+        raise ValueError(f"{flag} {item!r}: expected KEY=VALUE")
+    key, value = item.split("=", 1)
+    return key.strip().replace("-", "_"), value
+
+
+def sweep_main(argv: list[str], prog: str) -> int:
+    from rlfoundations.experiments.sweep import grid, make_jobs, run_jobs
+    from rlfoundations.trainer import settings_for
+
+    s = tyro.cli(SweepSettings, args=argv, prog=prog)
+    if s.seeds < 1:
+        raise ValueError(f"seeds must be >= 1, got {s.seeds}")
+    axes = {k: [_value(v) for v in _split_top(vals)]
+            for k, vals in (_pair(g, "--grid") for g in s.grid)}
+    common = {k: _value(v) for k, v in (_pair(x, "--set") for x in s.set)}
+    configs = grid(axes)
+    for config in configs:  # fail before starting anything: every setting is checked here
+        settings_for(s.algo, **common, **config)
+    jobs = make_jobs(s.algo, configs, range(s.seeds), s.out, common)
+    results = run_jobs(jobs, s.out, s.workers, s.backend, ray_address=s.ray_address)
+    table = Table(title=f"{s.algo} sweep: {len(configs)} configurations x {s.seeds} seeds")
+    for col in ("configuration", "solved", "median steps to solve", "final eval median [IQR]",
+                "median train s"):
+        table.add_column(col, justify="right")
+    for config in configs:
+        from rlfoundations.experiments.sweep import label_of
+
+        rs = [r for r in results if r["label"] == label_of(config)]
+        evals = np.array([r["final_eval_mean"] for r in rs], dtype=float)
+        steps = [r["solved_at_env_steps"] for r in rs if r["solved"]]
+        q1, med, q3 = np.nanpercentile(evals, [25, 50, 75]) if len(evals) else (np.nan,) * 3
+        table.add_row(label_of(config), f"{len(steps)}/{len(rs)}",
+                      f"{np.median(steps):,.0f}" if steps else "-",
+                      f"{med:.1f} [{q1:.1f}, {q3:.1f}]",
+                      f"{np.median([r['train_wall_s'] for r in rs]):.2f}")
+    Console().print(table)
+    print(f"runs and sweep.json in {s.out}")
+    return 0
