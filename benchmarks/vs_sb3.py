@@ -8,7 +8,8 @@ Both libraries run alternately on the same seeds under one solved rule
 crossing each multiple of 4096 env steps (SB3: at the start of the next rollout, i.e. right
 after the update, as our trainer does); solved at CartPole-v1 >= 475, Pendulum-v1 >= -200;
 evaluation time excluded from the clock; an unsolved seed counts its whole budget's time.
-Ours runs its preset (``train("ppo", env=...)``, no hyperparameters given). One torch
+Ours runs its built-in preset, no hyperparameters given (the preset is read once at the
+start, so a preset edited while this runs does not mix into one table). One torch
 thread for both by default (ours always uses one; it is also SB3's fastest for nets this
 small on 2 cores: measure with --sb3-threads 0 for torch's default).
 """
@@ -16,6 +17,9 @@ small on 2 cores: measure with --sb3-threads 0 for torch's default).
 from __future__ import annotations
 
 import argparse
+import json
+import tempfile
+from pathlib import Path
 
 import torch
 from _common import Judge, Result, dump_json, machine, print_table
@@ -24,6 +28,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 from rlfoundations import train
+from rlfoundations.settings import builtin_presets
 from rlfoundations.trainer import settings_for
 
 EVAL_EVERY = 4096
@@ -74,9 +79,9 @@ def sb3(env_id: str, seed: int, threads: int) -> Result:
     return judge.result("SB3")
 
 
-def ours(env_id: str, seed: int) -> Result:
+def ours(env_id: str, seed: int, preset: str) -> Result:
     s = train("ppo", env=env_id, seed=seed, eval_every=EVAL_EVERY, stop_when_solved=True,
-              save=False, quiet=True)
+              save=False, quiet=True, preset=preset)
     solved = s["solved"]
     return Result("ours", env_id, seed, solved,
                   s["solved_at_train_wall_s"] if solved else s["train_wall_s"],
@@ -98,17 +103,23 @@ def main() -> None:
           f"{info['gymnasium']}, stable-baselines3 {info['stable_baselines3']}, {info['date']}")
     print(f"# SB3 torch threads: {args.sb3_threads or default_threads}; ours: 1")
     everything: list[Result] = []
+    presets: dict[str, dict] = {}
+    tmp = tempfile.mkdtemp(prefix="vs_sb3-")
     for env_id in args.envs:
-        preset = settings_for("ppo", env=env_id)
-        print(f"# ours on {env_id}: {preset}")
-        if preset.total_timesteps != BUDGET[env_id]:
-            print(f"# NOTE: our preset's budget {preset.total_timesteps} != {BUDGET[env_id]}")
+        # The built-in preset, frozen for all seeds (it is read from disk on every train()).
+        presets[env_id] = builtin_presets("ppo").get(env_id, {})
+        preset_file = Path(tmp) / f"{env_id}.json"
+        preset_file.write_text(json.dumps(presets[env_id]))
+        budget = settings_for("ppo", env=env_id, preset=str(preset_file)).total_timesteps
+        print(f"# ours on {env_id}: preset {json.dumps(presets[env_id])}")
+        if budget != BUDGET[env_id]:
+            print(f"# NOTE: our preset's budget {budget} != SB3's {BUDGET[env_id]}")
         results: dict[str, list[Result]] = {"SB3 (RL Zoo)": [], "ours (preset)": []}
         for seed in range(2 if args.quick else args.seeds):
             names = list(results) if seed % 2 == 0 else list(results)[::-1]  # alternate
             for name in names:
                 r = sb3(env_id, seed, args.sb3_threads) if name.startswith("SB3") \
-                    else ours(env_id, seed)
+                    else ours(env_id, seed, str(preset_file))
                 results[name].append(r)
                 print(f"{env_id} seed {seed} {name}: {'solved' if r.solved else 'UNSOLVED'} "
                       f"{r.time_s:.2f} s {r.env_steps} steps (eval {r.eval_mean:.1f})",
@@ -118,7 +129,7 @@ def main() -> None:
                     results, "SB3 (RL Zoo)", "SB3/ours")
         everything += [r for rs in results.values() for r in rs]
     dump_json(args.json, info, everything, eval_every=EVAL_EVERY, budget=BUDGET,
-              sb3_threads=args.sb3_threads or default_threads,
+              sb3_threads=args.sb3_threads or default_threads, ours_presets=presets,
               zoo={k: {a: (b if not callable(b) else f"lin_{b(1.0):g}") for a, b in v.items()}
                    for k, v in ZOO.items()})
 
