@@ -127,3 +127,13 @@ def test_sweep_cli_checks_settings_before_running(tmp_path, capsys):
     assert code == 2 and "lr must be > 0" in capsys.readouterr().err
     code = main(["sweep", "reinforce", "--grid", "lr", "--out", str(tmp_path)])
     assert code == 2 and "expected KEY=VALUE" in capsys.readouterr().err
+
+
+def test_sweep_on_ray(tmp_path):
+    pytest.importorskip("ray")
+    jobs = make_jobs("reinforce", grid({"normalize_returns": [True, False]}), range(1),
+                     tmp_path, common={"episodes": 2, "eval_episodes": 2})
+    results = run_jobs(jobs, tmp_path, workers=2, backend="ray", progress=False)
+    assert [r["label"] for r in results] == ["normalize_returns=True",
+                                             "normalize_returns=False"]
+    assert all(r["episodes"] == 2 for r in results)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
@@ -96,9 +96,9 @@ class SweepSettings:
 
     algo: tyro.conf.Positional[Literal["reinforce", "a2c", "ppo"]]
     """The algorithm."""
-    grid: list[str] = field(default_factory=list)
+    grid: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """An axis KEY=V1,V2,... (repeatable); values are JSON (true, 0.001, [64,64]) or text."""
-    set: list[str] = field(default_factory=list)
+    set: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """A fixed setting KEY=VALUE for every run (repeatable)."""
     seeds: int = 3
     """Seeds per configuration (0 .. seeds-1)."""
@@ -156,8 +156,8 @@ def sweep_main(argv: list[str], prog: str) -> int:
     jobs = make_jobs(s.algo, configs, range(s.seeds), s.out, common)
     results = run_jobs(jobs, s.out, s.workers, s.backend, ray_address=s.ray_address)
     table = Table(title=f"{s.algo} sweep: {len(configs)} configurations x {s.seeds} seeds")
-    for col in ("configuration", "solved", "median steps to solve", "final eval median [IQR]",
-                "median train s"):
+    table.add_column("configuration", overflow="fold")
+    for col in ("solved", "median steps to solve", "final eval median [IQR]", "median train s"):
         table.add_column(col, justify="right")
     for config in configs:
         from rlfoundations.experiments.sweep import label_of
