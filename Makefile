@@ -6,11 +6,10 @@ PY     := $(VENV)/bin/python
 # instead of downloading a CUDA build of several GB; the package metadata keeps a range.
 TORCH  := torch==2.13.0
 
-.PHONY: demo test test-slow lint bench clean
+.PHONY: demo test test-slow lint bench bench-rl clean
 
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH)
 	touch $@
 
@@ -40,6 +39,10 @@ test-slow: $(VENV)/.installed-dev
 
 bench: $(VENV)/.installed-bench
 	$(PY) benchmarks/mdp_solvers.py
+
+bench-rl: $(VENV)/.installed-bench
+	$(PY) benchmarks/reinforce_cartpole.py
+	$(PY) benchmarks/vs_sb3.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
