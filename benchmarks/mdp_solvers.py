@@ -197,6 +197,19 @@ def read_bandwidth() -> dict:
             "threads": n}
 
 
+def peak_rss_bytes() -> int:
+    """This process's peak resident set (VmHWM; ru_maxrss would include the parent's peak,
+    which Linux carries across fork + exec)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
 def case_1m(S: int, tol: float, reps: int) -> dict:
     out = read_bandwidth()
     probs, cols, R = random_arrays(S)
@@ -235,7 +248,7 @@ def case_1m(S: int, tol: float, reps: int) -> dict:
     out["bytes_matvec"] = op.bytes_per_matvec()
     out["bytes_sweep"] = nnz * 12 + (S * A + 1) * 4 + S * A * 8 + 2 * S * 8
     out.update(S=S, nnz=nnz, blocks=op.nblocks, threads_used=op.threads,
-               peak_rss_GB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9)
+               peak_rss_GB=peak_rss_bytes() / 1e9)
     return out
 
 

@@ -125,9 +125,13 @@ class SweepOperator:
         P = self._P
         return self.nnz * (P.data.itemsize + P.indices.itemsize) + (n + 1) * 4 + n * 8 + S * 8
 
-    def _run_rows(self, r0: int, r1: int, x: np.ndarray, y: np.ndarray) -> None:
+    def _run_rows(self, r0: int, r1: int, x: np.ndarray, y: np.ndarray,
+                  init: np.ndarray | None) -> None:
         yr = y[r0:r1]
-        yr[:] = 0.0
+        if init is None:
+            yr[:] = 0.0
+        else:
+            yr[:] = init[r0:r1]
         n, w = self.shape[0], self.width
         for b in range(self.nblocks):  # a loop over column blocks
             lo = b * n
@@ -139,8 +143,9 @@ class SweepOperator:
                 m = sp.csr_matrix((self.data, self.indices, ptr - ptr[0]), shape=(r1 - r0, w))
                 yr += m @ xb
 
-    def matvec(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """out = P @ x, shape (n,)."""
+    def matvec(self, x: np.ndarray, out: np.ndarray | None = None,
+               init: np.ndarray | None = None) -> np.ndarray:
+        """out = P @ x, or init + P @ x when ``init`` (n,) is given, shape (n,)."""
         n, S = self.shape
         self.calls += 1
         if self._auto and self.calls > self.AUTO_BLOCK_AFTER:
@@ -153,9 +158,9 @@ class SweepOperator:
         else:
             x = np.ascontiguousarray(x, dtype=np.float64)
         if self.threads == 1:
-            self._run_rows(0, n, x, out)
+            self._run_rows(0, n, x, out, init)
         else:
-            futures = [_pool(self.threads).submit(self._run_rows, r0, r1, x, out)
+            futures = [_pool(self.threads).submit(self._run_rows, r0, r1, x, out, init)
                        for r0, r1 in self._rows]
             for f in futures:
                 f.result()
@@ -179,9 +184,10 @@ def bellman_backup(mdp, V: np.ndarray, out: np.ndarray | None = None) -> np.ndar
     V = np.asarray(V, dtype=np.float64)
     if V.shape != (mdp.S,):
         raise ValueError(f"V must have shape (S,) = ({mdp.S},); got {V.shape}")
-    flat = operator(mdp).matvec(V, None if out is None else out.reshape(-1))
-    flat *= mdp.gamma
-    flat += mdp._R_eff.reshape(-1)
+    # One pass: Q starts as R and the kernel adds P @ (gamma V) (gamma scales S numbers,
+    # not S*A).
+    flat = operator(mdp).matvec(mdp.gamma * V, None if out is None else out.reshape(-1),
+                                init=mdp._R_eff.reshape(-1))
     Q = flat.reshape(mdp.S, mdp.A)
     if mdp.has_mask:
         Q[~mdp._q_mask] = -np.inf

@@ -231,7 +231,6 @@ def _iterate_policy(mdp, P_pi, R_pi, tol, max_iter, inplace, iterations, trace):
         upper = sp.csr_matrix(sp.triu(P_pi, k=0, format="csr"))
     else:
         op = SweepOperator(P_pi)
-        buf = np.empty(S)
     limit = iterations if iterations is not None else max_iter
     bound, converged, k = np.inf, False, 0
     for step in range(1, limit + 1):  # a loop over sweeps; each sweep is vectorized
@@ -240,9 +239,7 @@ def _iterate_policy(mdp, P_pi, R_pi, tol, max_iter, inplace, iterations, trace):
             rhs = R_pi + gamma * (upper @ V)
             Vn = spla.spsolve_triangular(lower, rhs, lower=True, unit_diagonal=True)
         else:
-            Vn = op.matvec(V, buf).copy()
-            Vn *= gamma
-            Vn += R_pi
+            Vn = op.matvec(gamma * V, init=R_pi)  # R_pi + gamma P_pi V in one pass
         d = Vn - V
         d_max, d_min = float(d.max()), float(d.min())
         bound, shift = _stop_bound(d_max, d_min, gamma, span)
