@@ -30,7 +30,7 @@ from rlfoundations import train
 
 EVAL_EVERY = 1000
 EPISODES = 1500
-BATCHED = {"num_envs": 16, "episodes_per_update": 16, "lr": 3e-3}
+BATCHED = {"num_envs": 16, "episodes_per_update": 16, "lr": 1e-2}  # tuned on seeds 0-2
 
 
 class PolicyNetwork(nn.Module):  # the lesson's, verbatim
