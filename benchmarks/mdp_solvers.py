@@ -185,15 +185,21 @@ def _t(s: float) -> str:
 
 # --------------------------------------------------------- bandwidth + 1M
 def read_bandwidth() -> dict:
-    """GB/s of summing a 1 GB float64 array: one thread, and split over all threads."""
+    """Memory bandwidth of this machine, measured now: GB/s of summing a 1 GB float64 array
+    (bytes read) and of copying it (bytes read + written), one thread and all threads."""
     x = np.ones(125_000_000)
-    x.sum()
-    one = min(median_time(x.sum, 3)[0], 1e9)
+    y = np.empty_like(x)
+    np.copyto(y, x)
     n = num_threads()
-    parts = np.array_split(x, n)
+    xs, ys = np.array_split(x, n), np.array_split(y, n)
     with ThreadPoolExecutor(n) as ex:
-        many, _ = median_time(lambda: list(ex.map(np.sum, parts)), 3)
-    return {"read_1thread_GBps": x.nbytes / one / 1e9, "read_all_GBps": x.nbytes / many / 1e9,
+        read_1 = median_time(x.sum, 3)[0]
+        read_n = median_time(lambda: list(ex.map(np.sum, xs)), 3)[0]
+        copy_1 = median_time(lambda: np.copyto(y, x), 3)[0]
+        copy_n = median_time(lambda: list(ex.map(np.copyto, ys, xs)), 3)[0]
+    gb = x.nbytes / 1e9
+    return {"read_1thread_GBps": gb / read_1, "read_all_GBps": gb / read_n,
+            "copy_1thread_GBps": 2 * gb / copy_1, "copy_all_GBps": 2 * gb / copy_n,
             "threads": n}
 
 
@@ -258,6 +264,7 @@ def print_1m(d: dict, console: Console) -> None:
     t.add_column("value", justify="right")
     gb = lambda b, s: b / s / 1e9  # noqa: E731
     machine = max(d["read_all_GBps"], d["read_1thread_GBps"])
+    copy = max(d["copy_all_GBps"], d["copy_1thread_GBps"])
     rows = [
         ("construction (TabularMDP, validation)", _t(d["build_s"])),
         ("P @ V, plain scipy CSR (1 thread)", f"{_t(d['scipy_matvec_s'])}  "
@@ -269,10 +276,12 @@ def print_1m(d: dict, console: Console) -> None:
          f"({gb(d['bytes_matvec'], d['matvec_s']):.2f} GB/s)"),
         ("Bellman sweep (backup + max), blocked", f"{_t(d['sweep_s'])}  "
          f"({gb(d['bytes_sweep'], d['sweep_s']):.2f} GB/s)"),
-        ("machine read bandwidth, 1 thread / all", f"{d['read_1thread_GBps']:.1f} / "
+        ("machine bandwidth: read 1 thread / all", f"{d['read_1thread_GBps']:.1f} / "
          f"{d['read_all_GBps']:.1f} GB/s"),
-        ("sweep / machine read bandwidth (best of the two)",
-         f"{gb(d['bytes_sweep'], d['sweep_s']) / machine:.0%}"),
+        ("machine bandwidth: copy (read + write) 1 thread / all",
+         f"{d['copy_1thread_GBps']:.1f} / {d['copy_all_GBps']:.1f} GB/s"),
+        ("sweep / best read bandwidth", f"{gb(d['bytes_sweep'], d['sweep_s']) / machine:.0%}"),
+        ("sweep / best copy bandwidth", f"{gb(d['bytes_sweep'], d['sweep_s']) / copy:.0%}"),
         (f"value iteration, fresh model (bound {d['vi_bound']:.1e})",
          f"{_t(d['vi_fresh_s'])}, {d['vi_iterations']} sweeps"),
         ("value iteration, blocked operator", _t(d["vi_blocked_s"])),
