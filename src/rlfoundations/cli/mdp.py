@@ -119,7 +119,6 @@ def _finite(x: np.ndarray) -> list:
 
 
 def _as_json(model, res, s: SolveSettings) -> str:
-    S, A = model.S, model.A
     Q = [_finite(row) for row in res.Q]
     doc = {
         "mdp": model.name, "gamma": model.gamma, "method": res.method,
@@ -131,7 +130,6 @@ def _as_json(model, res, s: SolveSettings) -> str:
     }
     if s.show_trace and res.trace is not None:
         doc["trace"] = res.trace.tolist()
-    del S, A
     return json.dumps(doc, allow_nan=False)
 
 

@@ -358,7 +358,7 @@ def policy_iteration(
     in episodic MDPs where any policy that tries every action reaches a terminal state) and
     stops when the policy no longer changes; ``iterations`` counts evaluations.
     """
-    S, A = mdp.S, mdp.A
+    A = mdp.A
     pi = uniform_policy(mdp._q_mask) if policy is None else mdp.check_policy(policy)
     current = None
     converged, k = False, 0
@@ -376,7 +376,6 @@ def policy_iteration(
                  method="policy-iteration")
     res.bound = res.residual / (1.0 - mdp.gamma) if mdp.gamma < 1.0 else (
         0.0 if converged and res.residual <= 1e-9 else np.inf)
-    del S
     return res
 
 
