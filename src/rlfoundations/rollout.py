@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from gymnasium.vector import VectorEnv
 
+from rlfoundations.envs.serial import SerialVectorEnv
+
 
 @dataclass
 class Batch:
@@ -96,6 +98,8 @@ class Collector:
 
         An episode still running after ``max_episode_steps`` is cut there (truncated).
         """
+        if self.n == 1 and isinstance(self.envs, SerialVectorEnv):
+            return self._one_episode(deterministic)
         obs = self._reset()
         cap = self.max_episode_steps
         act, env_act = self.actor.act(obs, deterministic)
@@ -129,6 +133,36 @@ class Collector:
                      [float(rewards[:, i].sum()) for i in order],
                      [int(lengths[i]) for i in order],
                      [int(steps_so_far[lengths[i] - 1]) for i in order])
+
+    def _one_episode(self, deterministic: bool) -> Batch:
+        """``episodes()`` for one env, stepping the Gymnasium env itself: at one env the
+        batch bookkeeping (masks, per-step array ops) costs more than a CartPole step, and
+        this is the lesson's setting. Same result, same random numbers."""
+        env = self.envs.envs[0]
+        obs, _ = env.reset(seed=self.seed)
+        self.seed, self._obs = None, None
+        cap = self.max_episode_steps
+        obs_b = np.empty((min(cap, 1024) + 1, 1, *np.shape(obs)), np.float32)
+        actions, rewards = [], []
+        terminated = truncated = False
+        t = 0
+        while not (terminated or truncated):
+            if t + 1 == len(obs_b):
+                obs_b = np.concatenate([obs_b, np.empty_like(obs_b)])
+            obs_b[t, 0] = obs
+            a, env_a = self.actor.act(obs_b[t], deterministic)
+            obs, r, terminated, truncated, _ = env.step(env_a[0])
+            actions.append(a[0])
+            rewards.append(r)
+            t += 1
+            truncated = truncated or (t >= cap and not terminated)
+        obs_b[t, 0] = obs
+        term_b = np.zeros((t, 1), bool)
+        trunc_b = np.zeros((t, 1), bool)
+        term_b[-1], trunc_b[-1] = terminated, truncated
+        rew = np.asarray(rewards, np.float32)[:, None]
+        return Batch(obs_b[: t + 1], np.asarray(actions)[:, None], rew, term_b, trunc_b,
+                     np.ones((t, 1), bool), [float(rew.sum())], [t], [t])
 
     def steps(self, T: int) -> Batch:
         """``T`` steps of each env (T * N transitions, autoreset steps marked invalid)."""

@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from rlfoundations.advantages import discounted_cumsum, normalize
+from rlfoundations.advantages import discounted_cumsum
 from rlfoundations.algos.common import adam, flat, grad_norm, make_value, values_of
 from rlfoundations.nn import NumpyActor, make_policy
 from rlfoundations.rollout import Batch, Collector, concat_envs
@@ -81,6 +81,7 @@ class Reinforce:
                                     s.activation, shared_trunk=False)
             self.value_optimizer = adam(self.value.parameters(), s.vf_lr)
         self.actor = NumpyActor(self.policy, rng, action_space)
+        self.params = list(self.policy.parameters())
         self.episodes_done = 0
 
     def modules(self) -> dict[str, torch.nn.Module]:
@@ -122,8 +123,11 @@ class Reinforce:
             self.value_optimizer.step()
             value_loss = v_loss.item()
             weights = G_t - values.detach()
-        if s.normalize_returns:
-            weights = torch.from_numpy(normalize(weights.numpy()).astype(np.float32))
+        if s.normalize_returns and len(weights) > 1:
+            # torch's std is the unbiased one, as in the lesson: one episode, its numbers
+            weights = (weights - weights.mean()) / (weights.std() + 1e-8)
+        elif s.normalize_returns:
+            weights = weights - weights.mean()
         log_prob, entropy = self.policy.log_prob_entropy(obs, actions)
         if s.loss_reduction == "sum":
             loss = -(log_prob * weights).sum() / s.episodes_per_update
@@ -131,7 +135,7 @@ class Reinforce:
             loss = -(log_prob * weights).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        norm = grad_norm(list(self.policy.parameters()), s.max_grad_norm)
+        norm = grad_norm(self.params, s.max_grad_norm)
         self.optimizer.step()
         return {"loss": loss.item(), "grad_norm": norm, "entropy": entropy.detach().mean().item(),
                 "value_loss": value_loss}
