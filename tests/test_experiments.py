@@ -137,3 +137,18 @@ def test_sweep_on_ray(tmp_path):
     assert [r["label"] for r in results] == ["normalize_returns=True",
                                              "normalize_returns=False"]
     assert all(r["episodes"] == 2 for r in results)
+
+
+def test_gradient_variance_cli_tabular(capsys):
+    assert main(["experiment", "gradient-variance", "--mdp", "three-state", "--episodes",
+                 "3000", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["_exact"]["grad_norm"] > 0
+    assert report["lesson"]["bias"] > 10 * report["lesson"]["bias_se"]
+    assert report["baseline"]["total_variance"] < report["discounted"]["total_variance"]
+
+
+def test_gradient_variance_cli_cartpole(capsys):
+    assert main(["experiment", "gradient-variance", "--episodes", "6", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["_episodes"]["count"] == 6 and report["reward-to-go"]["mean_norm"] > 0

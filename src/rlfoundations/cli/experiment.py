@@ -69,6 +69,11 @@ class ProbeSettings:
     """Discount factor."""
     run_dir: str | None = None
     """Probe this run's trained policy instead of a fresh one."""
+    mdp: str | None = None
+    """Probe a tabular MDP instead (built-in name or JSON file): a softmax policy, each
+    estimator against the exact gradient."""
+    theta_scale: float = 0.0
+    """Tabular: logits theta ~ N(0, scale^2) (0: the uniform policy)."""
     json: bool = False
     """Print the numbers as one JSON object."""
 
@@ -78,6 +83,8 @@ def gradient_main(argv: list[str], prog: str) -> int:
     from rlfoundations.experiments.gradient_probe import probe
 
     s = tyro.cli(ProbeSettings, args=argv, prog=prog)
+    if s.mdp is not None:
+        return _tabular_probe(s)
     policy, env = None, s.env
     if s.run_dir:
         policy, config = load_policy(s.run_dir)
@@ -87,6 +94,35 @@ def gradient_main(argv: list[str], prog: str) -> int:
         print(json.dumps(result))
     else:
         _print_probe(Console(), result, f"on {env}" + (f" ({s.run_dir})" if s.run_dir else ""))
+    return 0
+
+
+def _tabular_probe(s: ProbeSettings) -> int:
+    from rlfoundations.cli.mdp import _load
+    from rlfoundations.mdp.gradient import estimator_report
+
+    if s.episodes < 2:
+        raise ValueError(f"episodes must be >= 2, got {s.episodes}")
+    mdp = _load(s.mdp)
+    theta = np.random.default_rng(s.seed).normal(size=(mdp.S, mdp.A)) * s.theta_scale
+    report = estimator_report(mdp, theta, s.episodes, seed=s.seed)
+    if s.json:
+        print(json.dumps(report))
+        return 0
+    ex = report["_exact"]
+    table = Table(title=f"REINFORCE estimators on {mdp.name} (gamma {mdp.gamma:g}) vs the exact "
+                  f"gradient, ||grad J|| = {ex['grad_norm']:.4g}, {s.episodes} episodes")
+    for col in ("weights w_t", "||mean g - grad J||", "noise level", "E||g - E g||^2",
+                "E||g - grad J||^2"):
+        table.add_column(col, justify="right")
+    names = {"discounted": "gamma^t G_t", "lesson": "G_t (lesson)",
+             "baseline": "gamma^t (G_t - V(s_t))"}
+    for key, label in names.items():
+        r = report[key]
+        table.add_row(label, f"{r['bias']:.4g}", f"{r['bias_se']:.4g}",
+                      f"{r['total_variance']:.4g}", f"{r['mse']:.4g}")
+    Console().print(table)
+    print("A bias well above the noise level is real: the lesson's G_t drops gamma^t.")
     return 0
 
 
