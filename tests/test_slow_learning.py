@@ -1,0 +1,48 @@
+"""Longer learning tests: `make test-slow` (they are deselected from `make test`)."""
+
+import pytest
+
+from rlfoundations import train
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_ppo_cartpole_every_seed(seed):
+    r = train("ppo", env="CartPole-v1", seed=seed, stop_when_solved=True, save=False, quiet=True)
+    assert r["solved"], r
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_ppo_pendulum_every_seed(seed):
+    r = train("ppo", env="Pendulum-v1", seed=seed, stop_when_solved=True, save=False,
+              quiet=True)
+    assert r["solved"] and r["final_eval_mean"] >= -200, r
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a2c_cartpole_solves(seed):
+    r = train("a2c", env="CartPole-v1", seed=seed, stop_when_solved=True, save=False,
+              quiet=True)
+    assert r["solved"], r
+
+
+@pytest.mark.parametrize("baseline", ["none", "mean", "value"])
+def test_reinforce_baselines_solve_cartpole(baseline):
+    r = train("reinforce", env="CartPole-v1", seed=1, episodes=1500, baseline=baseline,
+              eval_every=2000, stop_when_solved=True, save=False, quiet=True)
+    assert r["solved"], r
+
+
+def test_reinforce_pendulum_improves():
+    """Exercise 3: the Gaussian policy learns on Pendulum-v1 (the initial policy scores
+    about -1200); REINFORCE is slow here, so the bar is improvement, not solving."""
+    r = train("reinforce", env="Pendulum-v1", seed=0, episodes=2000, num_envs=16,
+              episodes_per_update=16, lr=1e-2, gamma=0.9, baseline="value", eval_every=0,
+              save=False, quiet=True)
+    assert r["final_eval_mean"] > -800, r
+
+
+def test_a2c_pendulum_improves():
+    r = train("a2c", env="Pendulum-v1", seed=0, save=False, quiet=True)
+    assert r["final_eval_mean"] > -900, r
