@@ -9,10 +9,13 @@
     greedy_policy, softmax_policy, epsilon_greedy_policy, uniform_policy
     examples              three_state, gridworld, small_gridworld, gamblers, from_gymnasium
     load_json, save_json  the JSON file format (docs/mdp.md)
+    exact_policy_gradient the policy gradient of a tabular softmax policy, exactly
+    sampled_gradients     REINFORCE estimates of it, one per simulated episode
 """
 
 from . import examples
 from .bellman import advantage, bellman_backup, bellman_residual, q_from_v
+from .gradient import exact_policy_gradient, sampled_gradients, softmax_from_logits
 from .io import from_dict, load_json, save_json, to_dict
 from .model import TabularMDP
 from .policies import epsilon_greedy_policy, greedy_policy, softmax_policy, uniform_policy
@@ -32,6 +35,7 @@ __all__ = [
     "bellman_residual",
     "epsilon_greedy_policy",
     "examples",
+    "exact_policy_gradient",
     "from_dict",
     "greedy_policy",
     "load_json",
@@ -39,7 +43,9 @@ __all__ = [
     "policy_evaluation",
     "policy_iteration",
     "q_from_v",
+    "sampled_gradients",
     "save_json",
+    "softmax_from_logits",
     "softmax_policy",
     "to_dict",
     "uniform_policy",
