@@ -120,3 +120,32 @@ def test_ppo_pendulum_reaches_minus_250_within_budget():
     r = train("ppo", env="Pendulum-v1", seed=0, total_timesteps=60_000, target=-250.0,
               stop_when_solved=True, save=False, quiet=True)
     assert r["solved"] and r["final_eval_mean"] >= -250, r
+
+
+@pytest.mark.parametrize("algo", ["a2c", "ppo"])
+def test_same_seed_same_result(algo):
+    runs = [train(algo, env="CartPole-v1", seed=s, total_timesteps=3000, eval_episodes=3,
+                  save=False, quiet=True) for s in (4, 4, 5)]
+    for r in runs:
+        r.pop("train_wall_s")
+    assert runs[0] == runs[1] and runs[0] != runs[2]
+
+
+def test_batch_of_only_autoreset_steps_is_not_learned_from():
+    # one env, one step per rollout: the step after each episode's end is an autoreset step
+    r = train("a2c", env="CartPole-v1", num_envs=1, n_steps=1, total_timesteps=300,
+              eval_episodes=2, save=False, quiet=True)
+    assert np.isfinite(r["final_eval_mean"])
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"target_kl": 0.0}, "target_kl must be > 0"),
+    ({"clip_range_vf": -1.0}, "clip_range_vf must be > 0"),
+    ({"vf_coef": -0.5}, "vf_coef must be >= 0"),
+    ({"ent_coef": -0.01}, "ent_coef must be >= 0"),
+    ({"hidden": ()}, "hidden must be one or more positive layer sizes"),
+    ({"n_steps": 0}, "n_steps must be >= 1"),
+])
+def test_ppo_settings_are_checked(bad, match):
+    with pytest.raises(ValueError, match=match):
+        settings_for("ppo", **bad)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from rlfoundations.advantages import discounted_cumsum, discounted_returns, gae, normalize
+from rlfoundations.advantages import discounted_cumsum, gae, normalize
 
 
 def lesson_returns(rewards, gamma):
@@ -14,21 +14,29 @@ def lesson_returns(rewards, gamma):
     return np.array(returns)
 
 
+def returns_of(r, term, trunc, gamma, next_values=None):
+    """Monte Carlo returns through GAE: lambda = 1 and V = 0 give G_t (bootstrapped from
+    ``next_values`` at truncation, and at the end of the batch)."""
+    zeros = np.zeros(r.shape)
+    return gae(r, zeros, zeros if next_values is None else next_values, term, trunc, gamma,
+               1.0)[1]
+
+
 def test_discounted_returns_hand_worked():
     # r = 1, 2, 3 with gamma 0.5: G_2 = 3, G_1 = 2 + 1.5 = 3.5, G_0 = 1 + 1.75 = 2.75
     r = np.array([[1.0], [2.0], [3.0]])
     term = np.array([[False], [False], [True]])
-    G = discounted_returns(r, term, np.zeros_like(term), 0.5)
-    np.testing.assert_allclose(G[:, 0], [2.75, 3.5, 3.0])
+    np.testing.assert_allclose(returns_of(r, term, np.zeros_like(term), 0.5)[:, 0],
+                               [2.75, 3.5, 3.0])
     np.testing.assert_allclose(discounted_cumsum(r, 0.5)[:, 0], [2.75, 3.5, 3.0])
 
 
 def test_returns_restart_at_episode_boundaries():
-    # one env, two episodes back to back: (1, 1 | done) then (1, 1, 1 | cut)
+    # one env, two episodes back to back: (1, 1 | done) then (1, 1, 1 | cut, V = 0)
     r = np.ones((5, 1))
     term = np.array([False, True, False, False, False])[:, None]
-    G = discounted_returns(r, term, np.zeros_like(term), 0.9)
-    np.testing.assert_allclose(G[:, 0], [1.9, 1.0, 2.71, 1.9, 1.0])
+    np.testing.assert_allclose(returns_of(r, term, np.zeros_like(term), 0.9)[:, 0],
+                               [1.9, 1.0, 2.71, 1.9, 1.0])
 
 
 def test_cumsum_matches_lesson_loop_per_column():
@@ -47,12 +55,15 @@ def test_truncation_bootstraps_with_final_value():
     r = np.ones((3, 1))
     trunc = np.array([False, False, True])[:, None]
     next_v = np.array([0.0, 0.0, 10.0])[:, None]
-    G = discounted_returns(r, np.zeros_like(trunc), trunc, 0.5, next_values=next_v)
+    G = returns_of(r, np.zeros_like(trunc), trunc, 0.5, next_v)
     # G_2 = 1 + 0.5 * 10 = 6, G_1 = 1 + 3 = 4, G_0 = 1 + 2 = 3
     np.testing.assert_allclose(G[:, 0], [3.0, 4.0, 6.0])
     # the same episode terminated instead: no bootstrap
-    G = discounted_returns(r, trunc, np.zeros_like(trunc), 0.5, next_values=next_v)
-    np.testing.assert_allclose(G[:, 0], [1.75, 1.5, 1.0])
+    np.testing.assert_allclose(returns_of(r, trunc, np.zeros_like(trunc), 0.5, next_v)[:, 0],
+                               [1.75, 1.5, 1.0])
+    # terminated and truncated on the same step (CartPole failing at step 500): terminal
+    np.testing.assert_allclose(returns_of(r, trunc, trunc, 0.5, next_v)[:, 0],
+                               [1.75, 1.5, 1.0])
 
 
 def test_gae_hand_computed():
@@ -105,10 +116,9 @@ def test_gae_rejects_lambda_out_of_range():
 
 
 def test_normalize_matches_lesson_torch_formula():
-    x = np.array([1.0, 2.0, 4.0, 8.0])
-    t = torch.tensor(x)
-    np.testing.assert_allclose(normalize(x), ((t - t.mean()) / (t.std() + 1e-8)).numpy())
-    mask = np.array([True, True, False, True])
-    out = normalize(x, mask)
-    assert out[mask].mean() == pytest.approx(0.0, abs=1e-12)
-    assert out[mask].std(ddof=1) == pytest.approx(1.0, abs=1e-6)
+    t = torch.tensor([1.0, 2.0, 4.0, 8.0])
+    torch.testing.assert_close(normalize(t), (t - t.mean()) / (t.std() + 1e-8))
+    out = normalize(torch.tensor([3.0, 5.0, 10.0]))
+    assert out.mean().item() == pytest.approx(0.0, abs=1e-6)
+    assert out.std().item() == pytest.approx(1.0, abs=1e-6)
+    torch.testing.assert_close(normalize(torch.tensor([7.0])), torch.tensor([0.0]))

@@ -120,3 +120,38 @@ def test_sigint_leaves_complete_files(tmp_path):
     assert sum(r["kind"] == "episode" for r in rows) == summary["episodes"]
     load_policy(run)  # the model file is complete and loads
     assert not [p for p in Path(run).iterdir() if p.name.endswith(".tmp")]
+
+
+def test_damaged_or_mismatched_model_is_a_clear_error(tmp_path, capsys):
+    run = tmp_path / "r"
+    assert main(["train", "reinforce", "--episodes", "2", "--quiet", "--run-dir", str(run),
+                 "--eval-episodes", "2"]) == 0
+    capsys.readouterr()
+    config = read_json(run / "config.json")
+    (run / "config.json").write_text(json.dumps({**config, "hidden": [32]}))
+    code, _, err = run_cli(capsys, "eval", str(run))
+    assert code == 2 and "do not match the network that config.json describes" in err
+    (run / "config.json").write_text(json.dumps(config))
+    (run / "model.safetensors").write_bytes(b"not a model")
+    code, _, err = run_cli(capsys, "eval", str(run))
+    assert code == 2 and "not a readable safetensors file" in err
+
+
+def test_run_files_have_the_usual_mode(tmp_path):
+    from rlfoundations import train
+
+    train("reinforce", episodes=1, quiet=True, eval_episodes=2, run_dir=str(tmp_path / "m"))
+    umask = os.umask(0)
+    os.umask(umask)
+    for name in ("config.json", "summary.json", "progress.csv", "model.safetensors"):
+        assert (tmp_path / "m" / name).stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_final_evaluation_is_not_repeated(tmp_path):
+    from rlfoundations import train
+
+    # 2048 steps of PPO with eval_every 2048: the in-loop evaluation is the final one
+    train("ppo", total_timesteps=2048, eval_every=2048, eval_episodes=2, quiet=True,
+          num_envs=8, n_steps=256, run_dir=str(tmp_path / "e"))
+    evals = read_progress(tmp_path / "e", kind="eval")
+    assert len({r["env_steps"] for r in evals}) == len(evals)

@@ -152,3 +152,18 @@ def test_gradient_variance_cli_cartpole(capsys):
     assert main(["experiment", "gradient-variance", "--episodes", "6", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["_episodes"]["count"] == 6 and report["reward-to-go"]["mean_norm"] > 0
+
+
+def test_resume_refuses_a_folder_with_other_settings(tmp_path):
+    jobs = make_jobs("reinforce", [{}], range(1), tmp_path,
+                     common={"episodes": 2, "eval_episodes": 2})
+    run_jobs(jobs, tmp_path, workers=1, progress=False)
+    other = make_jobs("reinforce", [{}], range(1), tmp_path,
+                      common={"episodes": 3, "eval_episodes": 2})
+    with pytest.raises(ValueError, match=r"holds a run with other settings \(episodes\)"):
+        run_jobs(other, tmp_path, workers=1, progress=False)
+
+
+def test_probe_episodes_checked_before_running():
+    with pytest.raises(ValueError, match="probe_episodes must be 0"):
+        VarianceSettings(probe_episodes=1).validate()

@@ -13,7 +13,7 @@ from rlfoundations.trainer import settings_for
 
 def make_agent(**kw):
     s = settings_for("reinforce", **kw)
-    envs = make_env(s.env, s.num_envs, s.seed)
+    envs = make_env(s.env, s.num_envs)
     torch.manual_seed(s.seed)
     agent = Reinforce(s, envs.single_observation_space, envs.single_action_space,
                       np.random.default_rng(s.seed))

@@ -82,3 +82,26 @@ def test_concat_envs_pads_invalid():
     np.testing.assert_array_equal(b.valid[:, 0], [1, 1, 0, 0])
     assert b.episode_returns == [3.0, 10.0] and b.episode_end_steps == [2, 6]
     assert np.isfinite(b.obs).all()
+
+
+def test_native_cartpole_autoreset_step_is_invalid_with_reward_zero():
+    from rlfoundations.envs import make_env
+
+    envs = make_env("CartPole-v1", 4)
+    c = Collector(envs, FixedActor(), seed=0)  # always push left: episodes of ~10 steps
+    b = c.steps(40)
+    after_done = np.zeros_like(b.valid)
+    after_done[1:] = (b.terminated | b.truncated)[:-1]
+    assert after_done.any()
+    np.testing.assert_array_equal(b.valid, ~after_done)
+    assert (b.rewards[after_done] == 0).all() and (b.rewards[b.valid] == 1).all()
+    # every finished episode's length counts only its valid steps
+    assert b.episode_lengths and sum(b.episode_lengths) <= b.num_steps
+    assert sum(b.episode_returns) == sum(b.episode_lengths)  # reward 1 per valid step
+
+
+def test_episodes_cut_at_max_episode_steps_with_several_envs():
+    c = Collector(counting_envs([99, 2, 99]), FixedActor(), seed=0, max_episode_steps=4)
+    b = c.episodes()
+    assert sorted(b.episode_lengths) == [2, 4, 4]
+    assert b.truncated[3, 0] and b.truncated[3, 2] and b.terminated[1, 1]

@@ -1,6 +1,6 @@
 """Returns and advantages, from a batch of shape (T, N) (time by envs).
 
-Lesson 71.5: G_t = sum_{k=0}^{T-t} gamma^k r_{t+k}, within one episode. With a learned
+Lesson 71.5: G_t = sum_{k=0}^{T-1-t} gamma^k r_{t+k}, within one episode of T steps. With a learned
 baseline V(s), the advantage estimate is A_t = G_t - V(s_t); generalised advantage
 estimation (Schulman et al. 2016) interpolates between that and the TD residual:
 
@@ -18,6 +18,7 @@ next-step autoreset, see ``rlfoundations.rollout``).
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scipy.signal import lfilter
 
 
@@ -29,25 +30,6 @@ def discounted_cumsum(x: np.ndarray, gamma: float) -> np.ndarray:
     """
     x = np.asarray(x, dtype=np.float64)
     return lfilter([1.0], [1.0, -float(gamma)], x[::-1], axis=0)[::-1]
-
-
-def discounted_returns(rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
-                       gamma: float, next_values: np.ndarray | None = None) -> np.ndarray:
-    """G_t = r_t + gamma [(1 - done_t) G_{t+1} + truncated_t V(s_{t+1})], shapes (T, N).
-
-    With ``next_values`` None, a truncated episode simply stops (the lesson's REINFORCE);
-    otherwise it bootstraps with V(s_{t+1}), and so does the last step of a rollout that
-    is not done (its episode goes on in the next batch).
-    """
-    T = rewards.shape[0]
-    dones = terminated | truncated
-    boot = np.zeros(rewards.shape) if next_values is None else np.asarray(next_values, float)
-    G = np.zeros(rewards.shape, dtype=np.float64)
-    g = boot[-1] * (~dones[-1]) if next_values is not None else np.zeros(rewards.shape[1:])
-    for t in range(T - 1, -1, -1):
-        g = rewards[t] + gamma * np.where(dones[t], truncated[t] * boot[t], g)
-        G[t] = g
-    return G
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray,
@@ -72,13 +54,12 @@ def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray,
     return advantages, advantages + values
 
 
-def normalize(x: np.ndarray, mask: np.ndarray | None = None, eps: float = 1e-8) -> np.ndarray:
-    """(x - mean) / (std + eps) over the entries where ``mask`` holds (all by default).
+def normalize(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """(x - mean) / (std + eps), the lesson's formula for returns (and PPO's for advantages).
 
-    The lesson normalizes one episode's returns with torch's std, which is the unbiased
-    (n - 1) estimate; so is this one, so one episode gives the lesson's numbers exactly.
+    std is torch's unbiased (n - 1) estimate, as in the lesson, so one episode gives the
+    lesson's numbers exactly; with fewer than two entries only the mean is removed.
     """
-    sel = x if mask is None else x[mask]
-    if sel.size < 2:
-        return x - sel.mean() if sel.size else x
-    return (x - sel.mean()) / (sel.std(ddof=1) + eps)
+    if x.numel() < 2:
+        return x - x.mean() if x.numel() else x
+    return (x - x.mean()) / (x.std() + eps)

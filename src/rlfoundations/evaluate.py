@@ -18,7 +18,7 @@ class Evaluator:
     see fresh start states from one reproducible stream."""
 
     def __init__(self, policy: Policy, env_id: str, episodes: int = 20, seed: int = 10_000):
-        self.envs = make_env(env_id, episodes, seed)
+        self.envs = make_env(env_id, episodes)
         actor = NumpyActor(policy, np.random.default_rng(seed), self.envs.single_action_space)
         self.collector = Collector(self.envs, actor, seed)
 
@@ -57,20 +57,17 @@ def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
 
 def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
     """The trained policy of a run directory and its config (nothing is unpickled)."""
-    from rlfoundations.nn import make_policy
+    from rlfoundations.nn import policy_for
     from rlfoundations.runs import MODEL_FILE, load_modules, read_json
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise NotADirectoryError(f"{run_dir} is not a run directory")
     config = read_json(run_dir / "config.json")
-    for key in ("env", "activation"):
-        if key not in config:
-            raise ValueError(f"{run_dir / 'config.json'}: missing field {key!r}")
+    if "env" not in config:
+        raise ValueError(f"{run_dir / 'config.json'}: missing field 'env'")
     envs = make_env(config["env"], 1)
-    policy = make_policy(envs.single_observation_space, envs.single_action_space,
-                         config.get("hidden"), config["activation"],
-                         config.get("policy", "auto"), config.get("log_std_init", 0.0))
+    policy = policy_for(config, envs.single_observation_space, envs.single_action_space)
     envs.close()
     load_modules(run_dir / MODEL_FILE, {"policy": policy})
     return policy, config

@@ -152,9 +152,21 @@ def make_policy(observation_space: gym.Space, action_space: gym.Space,
         raise TypeError(f"a {kind} policy does not fit the action space {action_space}; "
                         f"it needs a {fits} policy")
     if fits == "categorical":
-        return CategoricalPolicy(obs_dim, int(action_space.n), hidden or (64, 64), activation)
-    return GaussianPolicy(obs_dim, action_space.shape[0], hidden or (64,), activation,
-                          log_std_init)
+        return CategoricalPolicy(obs_dim, int(action_space.n),
+                                 (64, 64) if hidden is None else hidden, activation)
+    return GaussianPolicy(obs_dim, action_space.shape[0], (64,) if hidden is None else hidden,
+                          activation, log_std_init)
+
+
+def policy_for(settings, observation_space: gym.Space, action_space: gym.Space) -> Policy:
+    """The policy that training settings (a settings object, or a run's config.json as a
+    dict) describe: one function, so a saved run is rebuilt exactly as it was trained."""
+    get = settings.get if isinstance(settings, dict) else (
+        lambda k, d=None: getattr(settings, k, d))
+    hidden = get("hidden")
+    return make_policy(observation_space, action_space,
+                       None if hidden is None else tuple(hidden), get("activation", "relu"),
+                       get("policy", "auto"), get("log_std_init", 0.0))
 
 
 class NumpyActor:

@@ -51,10 +51,6 @@ class Batch:
     episode_end_steps: list[int] = field(default_factory=list)
 
     @property
-    def dones(self) -> np.ndarray:
-        return self.terminated | self.truncated
-
-    @property
     def num_steps(self) -> int:
         """Env transitions in the batch that belong to an episode."""
         return int(self.valid.sum())
@@ -124,7 +120,7 @@ class Collector:
         obs_b[t] = obs
         self._obs = None  # the envs are mid-autoreset: the next collection resets them
         valid = valid_b[:t]
-        rewards = np.where(valid, rew_b[:t], 0.0)
+        rewards = np.where(valid, rew_b[:t], 0.0).astype(np.float64)
         # Episode i ends at its last valid step; order the episodes by when they ended.
         lengths = valid.sum(0)
         order = np.argsort(lengths, kind="stable")
@@ -162,7 +158,8 @@ class Collector:
         term_b[-1], trunc_b[-1] = terminated, truncated
         rew = np.asarray(rewards, np.float32)[:, None]
         return Batch(obs_b[: t + 1], np.asarray(actions)[:, None], rew, term_b, trunc_b,
-                     np.ones((t, 1), bool), [float(rew.sum())], [t], [t])
+                     np.ones((t, 1), bool), [float(np.sum(rewards, dtype=np.float64))], [t],
+                     [t])
 
     def steps(self, T: int) -> Batch:
         """``T`` steps of each env (T * N transitions, autoreset steps marked invalid)."""

@@ -27,6 +27,8 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 MODEL_FILE = "model.safetensors"
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 def atomic_write(path: str | Path, data: bytes | str) -> None:
@@ -36,6 +38,7 @@ def atomic_write(path: str | Path, data: bytes | str) -> None:
     raw = data.encode() if isinstance(data, str) else data
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual mode
         with os.fdopen(fd, "wb") as f:
             f.write(raw)
             f.flush()
@@ -139,8 +142,17 @@ def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found")
-    tensors = st_load(path.read_bytes())
+    try:
+        tensors = st_load(path.read_bytes())
+    except Exception as exc:  # safetensors raises its own error type on a damaged file
+        raise ValueError(f"{path}: not a readable safetensors file ({exc})") from None
     for name, m in modules.items():
         prefix = f"{name}."
         state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-        m.load_state_dict(state, strict=True)
+        try:
+            m.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            first = str(exc).strip().splitlines()
+            raise ValueError(f"{path}: the {name} parameters do not match the network that "
+                             f"config.json describes ({' '.join(first[1:2]) or first[0]})"
+                             ) from None

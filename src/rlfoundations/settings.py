@@ -32,7 +32,7 @@ class TrainSettings:
     """Preset: an env id of the built-in presets, a JSON file of settings, or 'none'
     (default: the built-in preset for --env, if there is one)."""
     seed: int = 0
-    """Seed of the networks, the action sampling and the envs (env i gets seed + i)."""
+    """Seed of the networks, the action sampling and the envs (evaluation envs: seed + 10000)."""
     num_envs: int = 1
     """Environments stepped together as one batch."""
     gamma: float = 0.99
@@ -45,6 +45,8 @@ class TrainSettings:
     """Hidden layer sizes of the policy (default: 64 64 for Discrete, 64 for Box)."""
     activation: Literal["relu", "tanh"] = "relu"
     """Hidden-layer activation."""
+    log_std_init: float = 0.0
+    """Initial log standard deviation of a Gaussian policy (exercise 3: 0)."""
     eval_every: int = 4096
     """Evaluate every this many env steps (0: only at the end)."""
     eval_episodes: int = 20
@@ -68,16 +70,22 @@ class TrainSettings:
         """Raise ValueError naming the first setting out of range."""
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
-        for name in ("lr",):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("num_envs", "eval_episodes", "torch_threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.eval_every < 0:
-            raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
-        if self.hidden is not None and any(h < 1 for h in self.hidden):
-            raise ValueError(f"hidden sizes must be positive, got {list(self.hidden)}")
+        require(self, "> 0", "lr")
+        require(self, ">= 1", "num_envs", "eval_episodes", "torch_threads")
+        require(self, ">= 0", "eval_every")
+        if self.hidden is not None and (not self.hidden or any(h < 1 for h in self.hidden)):
+            raise ValueError(f"hidden must be one or more positive layer sizes, "
+                             f"got {list(self.hidden)}")
+
+
+def require(obj, rule: str, *names: str) -> None:
+    """Check that each named setting of ``obj`` satisfies ``rule`` ("> 0", ">= 0" or ">= 1");
+    None counts as unset and passes. Raises ValueError naming the first that does not."""
+    tests = {"> 0": lambda v: v > 0, ">= 0": lambda v: v >= 0, ">= 1": lambda v: v >= 1}
+    for name in names:
+        value = getattr(obj, name)
+        if value is not None and not tests[rule](value):
+            raise ValueError(f"{name} must be {rule}, got {value}")
 
 
 def _type_ok(value, tp) -> bool:

@@ -82,7 +82,7 @@ class Trainer:
         torch.set_num_threads(s.torch_threads)
         torch.manual_seed(s.seed)
         self.target = target_for(s.env, s.target)
-        self.envs = make_env(s.env, s.num_envs, s.seed)
+        self.envs = make_env(s.env, s.num_envs)
         cls = algorithm(algo)[0]
         rng = np.random.default_rng(s.seed)
         self.agent = cls(s, self.envs.single_observation_space, self.envs.single_action_space,
@@ -113,8 +113,11 @@ class Trainer:
         interrupted = False
         progress = _Progress(self.algo_name, s, quiet=s.quiet)
 
+        evaluated_at = None
+
         def evaluate() -> None:
-            nonlocal last_eval, solved_at
+            nonlocal last_eval, solved_at, evaluated_at
+            evaluated_at = env_steps
             r = evaluator()
             last_eval = (float(r.mean()), float(r.std()))
             self.log.add(kind="eval", env_steps=env_steps, wall_s=train_s,
@@ -126,7 +129,8 @@ class Trainer:
             while not agent.finished(env_steps):
                 t0 = time.perf_counter()
                 batch = agent.collect(self.collector)
-                metrics = agent.update(batch)
+                # a batch of nothing but autoreset steps has nothing to learn from
+                metrics = agent.update(batch) if batch.num_steps else None
                 train_s += time.perf_counter() - t0
                 for r, n, end in zip(batch.episode_returns, batch.episode_lengths,
                                      batch.episode_end_steps, strict=True):
@@ -135,9 +139,10 @@ class Trainer:
                     self.log.add(kind="episode", env_steps=env_steps + end, wall_s=train_s,
                                  episode=episodes, length=n, **{"return": r})
                 env_steps += batch.num_steps
-                updates += 1
-                self.log.add(kind="update", env_steps=env_steps, wall_s=train_s,
-                             update=updates, **metrics)
+                if metrics is not None:
+                    updates += 1
+                    self.log.add(kind="update", env_steps=env_steps, wall_s=train_s,
+                                 update=updates, **metrics)
                 if next_eval is not None and env_steps >= next_eval:
                     next_eval += s.eval_every * (1 + (env_steps - next_eval) // s.eval_every)
                     evaluate()
@@ -148,7 +153,7 @@ class Trainer:
                                      or time.perf_counter() - last_flush > FLUSH_EVERY_S):
                     self.log.flush()
                     last_flush = time.perf_counter()
-            if not (s.stop_when_solved and solved_at[0] is not None):
+            if evaluated_at != env_steps:
                 evaluate()  # the final evaluation
         except KeyboardInterrupt:
             interrupted = True

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from rlfoundations.advantages import normalize
 from rlfoundations.algos.actor_critic import ActorCritic, ActorCriticSettings
-from rlfoundations.algos.common import flat, grad_norm
+from rlfoundations.algos.common import flat
 
 
 @dataclass
@@ -34,23 +34,17 @@ class A2C(ActorCritic):
     metrics = ("loss", "pg_loss", "value_loss", "entropy", "grad_norm", "lr")
 
     def update(self, batch) -> dict[str, float]:
-        s = self.s
-        adv, returns, _ = self.advantages(batch)
-        if s.normalize_advantage:
-            adv = normalize(adv, batch.valid)
-        obs, actions, adv_t, ret_t = flat(batch, adv, returns)
+        advantages, returns, _ = self.advantages(batch)
+        obs, actions, advantages, returns = flat(batch, advantages, returns)
+        if self.s.normalize_advantage:
+            advantages = normalize(advantages)
         log_prob, entropy = self.policy.log_prob_entropy(obs, actions)
-        pg_loss = -(log_prob * adv_t).mean()
-        value_loss = (self.value(obs) - ret_t).pow(2).mean()
-        ent = entropy.mean()
-        loss = pg_loss + s.vf_coef * value_loss - s.ent_coef * ent
-        lr = self.lr_now()
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        norm = grad_norm(self.params, s.max_grad_norm)
-        self.optimizer.step()
+        pg_loss = -(log_prob * advantages).mean()
+        value_loss = (self.value(obs) - returns).pow(2).mean()
+        entropy = entropy.mean()
+        loss = self.loss(pg_loss, value_loss, entropy)
+        lr = self.set_lr()
+        norm = self.step(loss)
         self.env_steps += batch.num_steps
         return {"loss": loss.item(), "pg_loss": pg_loss.item(), "value_loss": value_loss.item(),
-                "entropy": ent.item(), "grad_norm": norm, "lr": lr}
+                "entropy": entropy.item(), "grad_norm": norm, "lr": lr}

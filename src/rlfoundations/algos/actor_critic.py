@@ -11,10 +11,10 @@ import numpy as np
 import torch
 
 from rlfoundations.advantages import gae
-from rlfoundations.algos.common import adam, make_value, unique_parameters, values_of
-from rlfoundations.nn import NumpyActor, make_policy
+from rlfoundations.algos.common import adam, grad_norm, make_value, unique_parameters, values_of
+from rlfoundations.nn import NumpyActor, policy_for
 from rlfoundations.rollout import Batch, Collector
-from rlfoundations.settings import TrainSettings
+from rlfoundations.settings import TrainSettings, require
 
 
 @dataclass
@@ -34,29 +34,24 @@ class ActorCriticSettings(TrainSettings):
     max_grad_norm: float | None = 0.5
     """Clip the gradient's global norm to this (None: no clipping)."""
     normalize_advantage: bool = True
-    """Normalize advantages (per minibatch): (A - mean) / (std + 1e-8)."""
+    """Normalize advantages, (A - mean) / (std + 1e-8): per minibatch in PPO, per batch in
+    A2C."""
     anneal_lr: bool = False
     """Decay the learning rate linearly to 0 over total_timesteps."""
     shared_trunk: bool = False
     """Value head on the policy's hidden layers instead of its own network."""
     vf_hidden: tuple[int, ...] = (64, 64)
     """Hidden sizes of the separate value network."""
-    log_std_init: float = 0.0
-    """Initial log standard deviation of a Gaussian policy."""
     reward_scale: float = 1.0
     """Multiply rewards by this for learning (values, advantages); logged returns stay raw."""
 
     def validate(self) -> None:
         super().validate()
-        for name in ("total_timesteps", "n_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self, ">= 1", "total_timesteps", "n_steps")
+        require(self, "> 0", "reward_scale", "max_grad_norm")
+        require(self, ">= 0", "vf_coef", "ent_coef")
         if not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"gae_lambda must be in [0, 1], got {self.gae_lambda}")
-        if not self.reward_scale > 0:
-            raise ValueError(f"reward_scale must be > 0, got {self.reward_scale}")
-        if self.max_grad_norm is not None and self.max_grad_norm <= 0:
-            raise ValueError(f"max_grad_norm must be > 0 or None, got {self.max_grad_norm}")
 
 
 class ActorCritic:
@@ -67,8 +62,7 @@ class ActorCritic:
     def __init__(self, s: ActorCriticSettings, observation_space, action_space,
                  rng: np.random.Generator):
         self.s = s
-        self.policy = make_policy(observation_space, action_space, s.hidden, s.activation,
-                                  s.policy, s.log_std_init)
+        self.policy = policy_for(s, observation_space, action_space)
         self.value = make_value(self.policy, observation_space.shape[0], s.vf_hidden,
                                 s.activation, s.shared_trunk)
         self.params = unique_parameters(self.policy, self.value)
@@ -86,11 +80,29 @@ class ActorCritic:
     def collect(self, collector: Collector) -> Batch:
         return collector.steps(self.s.n_steps)
 
-    def lr_now(self) -> float:
-        """lr, times the fraction of the budget left when annealing."""
-        if not self.s.anneal_lr:
-            return self.s.lr
-        return self.s.lr * max(0.0, 1.0 - self.env_steps / self.s.total_timesteps)
+    def budget_left(self) -> float:
+        """The fraction of total_timesteps still to go, in [0, 1] (for annealing)."""
+        return max(0.0, 1.0 - self.env_steps / self.s.total_timesteps)
+
+    def set_lr(self) -> float:
+        """Set and return lr, annealed linearly to 0 over the budget when asked."""
+        lr = self.s.lr * (self.budget_left() if self.s.anneal_lr else 1.0)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        return lr
+
+    def loss(self, pg_loss: torch.Tensor, value_loss: torch.Tensor,
+             entropy: torch.Tensor) -> torch.Tensor:
+        """L = L^PG + vf_coef L^VF - ent_coef H."""
+        return pg_loss + self.s.vf_coef * value_loss - self.s.ent_coef * entropy
+
+    def step(self, loss: torch.Tensor) -> float:
+        """One optimizer step on ``loss``; the gradient norm before clipping."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        norm = grad_norm(self.params, self.s.max_grad_norm)
+        self.optimizer.step()
+        return norm
 
     def advantages(self, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """GAE advantages, value targets and V(s_t), each (T, N)."""

@@ -9,7 +9,9 @@ For each rollout, ``n_epochs`` passes over shuffled minibatches of
 
 with A_t from GAE(gamma, lambda) (normalized per minibatch), R_t = A_t + V_old(s_t),
 gradient-norm clipping, optional linear annealing of lr and eps, and an optional early
-stop of the epochs once the approximate KL(pi_old || pi) exceeds 1.5 target_kl.
+stop of the epochs once the approximate KL(pi_old || pi) exceeds 1.5 target_kl. The
+optional value clipping is Stable-Baselines3's: V is clipped to V_old +- clip_range_vf
+before the squared error (not the max of clipped and unclipped errors, as in baselines).
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ from dataclasses import dataclass
 
 import torch
 
+from rlfoundations.advantages import normalize
 from rlfoundations.algos.actor_critic import ActorCritic, ActorCriticSettings
-from rlfoundations.algos.common import flat, grad_norm
+from rlfoundations.algos.common import flat
+from rlfoundations.settings import require
 
 
 def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor,
@@ -51,11 +55,8 @@ class PPOSettings(ActorCriticSettings):
 
     def validate(self) -> None:
         super().validate()
-        for name in ("batch_size", "n_epochs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.clip_range > 0:
-            raise ValueError(f"clip_range must be > 0, got {self.clip_range}")
+        require(self, ">= 1", "batch_size", "n_epochs")
+        require(self, "> 0", "clip_range", "clip_range_vf", "target_kl")
 
 
 class PPO(ActorCritic):
@@ -64,15 +65,12 @@ class PPO(ActorCritic):
 
     def update(self, batch) -> dict[str, float]:
         s = self.s
-        adv, returns, values = self.advantages(batch)
-        obs, actions, adv_t, ret_t, v_old = flat(batch, adv, returns, values)
+        advantages, returns, values = self.advantages(batch)
+        obs, actions, advantages, returns, old_values = flat(batch, advantages, returns, values)
         with torch.no_grad():
-            logp_old, _ = self.policy.log_prob_entropy(obs, actions)
-        frac = max(0.0, 1.0 - self.env_steps / s.total_timesteps)
-        lr = self.lr_now()
-        clip = s.clip_range * frac if s.anneal_clip else s.clip_range
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
+            old_log_prob, _ = self.policy.log_prob_entropy(obs, actions)
+        lr = self.set_lr()
+        clip = s.clip_range * (self.budget_left() if s.anneal_clip else 1.0)
         m = len(obs)
         names = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
         sums = torch.zeros(len(names))
@@ -82,29 +80,27 @@ class PPO(ActorCritic):
             perm = torch.randperm(m, generator=self.generator)
             for start in range(0, m, s.batch_size):
                 idx = perm[start:start + s.batch_size]
-                o, a, lp_old, adv_mb = obs[idx], actions[idx], logp_old[idx], adv_t[idx]
-                log_prob, entropy = self.policy.log_prob_entropy(o, a)
-                log_ratio = log_prob - lp_old
+                o = obs[idx]
+                log_prob, entropy = self.policy.log_prob_entropy(o, actions[idx])
+                log_ratio = log_prob - old_log_prob[idx]
                 ratio = log_ratio.exp()
-                if s.normalize_advantage and len(idx) > 1:
-                    adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
-                pg_loss = clipped_surrogate(ratio, adv_mb, clip)
+                mb_advantages = advantages[idx]
+                if s.normalize_advantage:
+                    mb_advantages = normalize(mb_advantages)
+                pg_loss = clipped_surrogate(ratio, mb_advantages, clip)
                 v = self.value(o)
                 if s.clip_range_vf is not None:
-                    v = v_old[idx] + torch.clamp(v - v_old[idx], -s.clip_range_vf,
-                                                 s.clip_range_vf)
-                value_loss = (v - ret_t[idx]).pow(2).mean()
-                ent = entropy.mean()
-                loss = pg_loss + s.vf_coef * value_loss - s.ent_coef * ent
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                norms += grad_norm(self.params, s.max_grad_norm)
-                self.optimizer.step()
+                    v = old_values[idx] + torch.clamp(v - old_values[idx], -s.clip_range_vf,
+                                                      s.clip_range_vf)
+                value_loss = (v - returns[idx]).pow(2).mean()
+                entropy = entropy.mean()
+                loss = self.loss(pg_loss, value_loss, entropy)
+                norms += self.step(loss)
                 steps += 1
                 with torch.no_grad():
                     approx_kl = ((ratio - 1.0) - log_ratio).mean()
                     clip_fraction = ((ratio - 1.0).abs() > clip).float().mean()
-                    sums += torch.stack([loss, pg_loss, value_loss, ent, approx_kl,
+                    sums += torch.stack([loss, pg_loss, value_loss, entropy, approx_kl,
                                          clip_fraction])
                 if s.target_kl is not None and approx_kl.item() > 1.5 * s.target_kl:
                     break
@@ -114,5 +110,5 @@ class PPO(ActorCritic):
         self.env_steps += batch.num_steps
         means = (sums / max(steps, 1)).tolist()
         return dict(zip(names, means, strict=True)) | {
-            "grad_norm": norms / max(steps, 1), "lr": lr, "clip_range": clip, "epochs_run":
-            steps / max(1, -(-m // s.batch_size))}
+            "grad_norm": norms / max(steps, 1), "lr": lr, "clip_range": clip,
+            "epochs_run": steps / max(1, -(-m // s.batch_size))}

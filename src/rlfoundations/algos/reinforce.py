@@ -1,7 +1,7 @@
 """REINFORCE (Williams 1992), as the lesson defines it (71.5), with optional baselines.
 
 1. Collect trajectories tau = (s_0, a_0, r_0, s_1, ...) with pi_theta.
-2. Returns G_t = sum_{k=0}^{T-t} gamma^k r_{t+k} within each episode.
+2. Returns G_t = sum_{k=0}^{T-1-t} gamma^k r_{t+k} within each episode of T steps.
 3. theta <- theta + alpha sum_t grad log pi_theta(a_t|s_t) G_t, i.e. minimise
    L(theta) = - sum_t log pi_theta(a_t|s_t) G_t with Adam.
 
@@ -11,9 +11,10 @@ time and averages over the K episodes (K = 1: the lesson's loss exactly); "mean"
 over all steps. Normalization then runs over all the batch's returns.
 
 Baselines (they leave the gradient's expectation unchanged and lower its variance):
-``mean`` subtracts the batch's mean return; ``value`` subtracts a learned V_phi(s_t),
-fitted to G_t by mean squared error, with truncated episodes bootstrapping G from V of
-their final observation.
+``mean`` subtracts the batch's mean return (a no-op when the returns are normalized, which
+removes the mean already); ``value`` subtracts a learned V_phi(s_t), fitted to G_t by mean
+squared error, with truncated episodes bootstrapping G from V of their final observation.
+With a baseline, normalization applies to G_t - b.
 """
 
 from __future__ import annotations
@@ -24,11 +25,11 @@ from typing import Literal
 import numpy as np
 import torch
 
-from rlfoundations.advantages import discounted_cumsum
+from rlfoundations.advantages import discounted_cumsum, normalize
 from rlfoundations.algos.common import adam, flat, grad_norm, make_value, values_of
-from rlfoundations.nn import NumpyActor, make_policy
+from rlfoundations.nn import NumpyActor, policy_for
 from rlfoundations.rollout import Batch, Collector, concat_envs
-from rlfoundations.settings import TrainSettings
+from rlfoundations.settings import TrainSettings, require
 
 
 @dataclass
@@ -36,9 +37,10 @@ class ReinforceSettings(TrainSettings):
     """REINFORCE; defaults are the lesson's."""
 
     episodes: int = 1000
-    """Training episodes (the budget)."""
+    """Training episodes (the budget; rounded up to a multiple of episodes_per_update)."""
     normalize_returns: bool = True
-    """Normalize the returns of each update: (G - mean) / (std + 1e-8)."""
+    """Normalize the returns of each update: (G - mean) / (std + 1e-8) (with a baseline,
+    of G - b)."""
     episodes_per_update: int = 1
     """Episodes in each gradient step (a multiple of num_envs)."""
     loss_reduction: Literal["sum", "mean"] = "sum"
@@ -54,10 +56,8 @@ class ReinforceSettings(TrainSettings):
 
     def validate(self) -> None:
         super().validate()
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        if self.vf_lr <= 0:
-            raise ValueError(f"vf_lr must be > 0, got {self.vf_lr}")
+        require(self, ">= 1", "episodes")
+        require(self, "> 0", "vf_lr", "max_grad_norm")
         if self.episodes_per_update < 1 or self.episodes_per_update % self.num_envs:
             raise ValueError(
                 f"episodes_per_update ({self.episodes_per_update}) must be a positive "
@@ -72,8 +72,7 @@ class Reinforce:
     def __init__(self, s: ReinforceSettings, observation_space, action_space,
                  rng: np.random.Generator):
         self.s = s
-        self.policy = make_policy(observation_space, action_space, s.hidden, s.activation,
-                                  s.policy)
+        self.policy = policy_for(s, observation_space, action_space)
         self.optimizer = adam(self.policy.parameters(), s.lr)
         self.value = None
         if s.baseline == "value":
@@ -100,8 +99,9 @@ class Reinforce:
         """G_t for every step, (T, N): each column is one episode from t = 0 (then zeros)."""
         rewards = np.where(batch.valid, batch.rewards, 0.0)
         if self.value is not None:
-            # A truncated episode's return includes gamma V(s_T) of its final observation.
-            last = batch.truncated & batch.valid
+            # A truncated episode's return includes gamma V(s_T) of its final observation
+            # (not a terminated one, even when the time limit fell on the same step).
+            last = batch.truncated & ~batch.terminated & batch.valid
             if last.any():
                 v_next = values_of(self.value, batch.obs[1:])
                 rewards = rewards + self.s.gamma * np.where(last, v_next, 0.0)
@@ -109,25 +109,21 @@ class Reinforce:
 
     def update(self, batch: Batch) -> dict[str, float]:
         s = self.s
-        G = self.returns(batch)
-        obs, actions, G_t = flat(batch, G)
-        weights = G_t
+        obs, actions, returns = flat(batch, self.returns(batch))
+        weights = returns  # G_t, or G_t - b with a baseline
         value_loss = float("nan")
         if s.baseline == "mean":
-            weights = G_t - G_t.mean()
+            weights = returns - returns.mean()
         elif self.value is not None:
             values = self.value(obs)
-            v_loss = (values - G_t).pow(2).mean()
+            v_loss = (values - returns).pow(2).mean()
             self.value_optimizer.zero_grad(set_to_none=True)
             v_loss.backward()
             self.value_optimizer.step()
             value_loss = v_loss.item()
-            weights = G_t - values.detach()
-        if s.normalize_returns and len(weights) > 1:
-            # torch's std is the unbiased one, as in the lesson: one episode, its numbers
-            weights = (weights - weights.mean()) / (weights.std() + 1e-8)
-        elif s.normalize_returns:
-            weights = weights - weights.mean()
+            weights = returns - values.detach()
+        if s.normalize_returns:
+            weights = normalize(weights)
         log_prob, entropy = self.policy.log_prob_entropy(obs, actions)
         if s.loss_reduction == "sum":
             loss = -(log_prob * weights).sum() / s.episodes_per_update

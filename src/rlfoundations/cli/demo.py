@@ -23,6 +23,9 @@ def main(argv: list[str], prog: str) -> int:
     summary = trainer.run()
     print(json.dumps(summary))
     run = trainer.run_dir
+    if summary.get("interrupted"):
+        console.print(f"interrupted; what was done is in {run}")
+        return 130
     gif, total = record_gif(trainer.agent.policy, "CartPole-v1", run / "episode.gif", seed=1)
     verdict = "solved" if summary["solved"] else "not solved"
     console.print(f"{verdict} after {summary['env_steps']:,} env steps, "

@@ -11,6 +11,9 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from rlfoundations.runs import clean_json
+from rlfoundations.settings import require
+
 
 def _fmt_summary(d: dict) -> str:
     return f"{d['mean']:.1f} [{d['ci_low']:.1f}, {d['ci_high']:.1f}]"
@@ -65,8 +68,8 @@ class ProbeSettings:
     """Episodes sampled (one gradient per episode per estimator)."""
     seed: int = 0
     """Seed of the fresh policy and of the episodes."""
-    gamma: float = 0.99
-    """Discount factor."""
+    gamma: float | None = None
+    """Discount factor (default: 0.99, a run's own, or the MDP's own)."""
     run_dir: str | None = None
     """Probe this run's trained policy instead of a fresh one."""
     mdp: str | None = None
@@ -85,29 +88,31 @@ def gradient_main(argv: list[str], prog: str) -> int:
     s = tyro.cli(ProbeSettings, args=argv, prog=prog)
     if s.mdp is not None:
         return _tabular_probe(s)
-    policy, env = None, s.env
+    policy, env, gamma = None, s.env, 0.99
     if s.run_dir:
         policy, config = load_policy(s.run_dir)
-        env = config["env"]
-    result = probe(env, s.episodes, s.seed, s.gamma, policy)
+        env, gamma = config["env"], config.get("gamma", gamma)
+    result = probe(env, s.episodes, s.seed, gamma if s.gamma is None else s.gamma, policy)
     if s.json:
-        print(json.dumps(result))
+        print(json.dumps(clean_json(result)))
     else:
         _print_probe(Console(), result, f"on {env}" + (f" ({s.run_dir})" if s.run_dir else ""))
     return 0
 
 
 def _tabular_probe(s: ProbeSettings) -> int:
-    from rlfoundations.cli.mdp import _load
+    from rlfoundations.mdp.examples import load_mdp
     from rlfoundations.mdp.gradient import estimator_report
 
     if s.episodes < 2:
         raise ValueError(f"episodes must be >= 2, got {s.episodes}")
-    mdp = _load(s.mdp)
+    mdp = load_mdp(s.mdp)
+    if s.gamma is not None:
+        mdp = mdp.with_gamma(s.gamma)
     theta = np.random.default_rng(s.seed).normal(size=(mdp.S, mdp.A)) * s.theta_scale
     report = estimator_report(mdp, theta, s.episodes, seed=s.seed)
     if s.json:
-        print(json.dumps(report))
+        print(json.dumps(clean_json(report)))
         return 0
     ex = report["_exact"]
     table = Table(title=f"REINFORCE estimators on {mdp.name} (gamma {mdp.gamma:g}) vs the exact "
@@ -177,12 +182,11 @@ def _pair(item: str, flag: str) -> tuple[str, str]:
 
 
 def sweep_main(argv: list[str], prog: str) -> int:
-    from rlfoundations.experiments.sweep import grid, make_jobs, run_jobs
+    from rlfoundations.experiments.sweep import grid, label_of, make_jobs, run_jobs
     from rlfoundations.trainer import settings_for
 
     s = tyro.cli(SweepSettings, args=argv, prog=prog)
-    if s.seeds < 1:
-        raise ValueError(f"seeds must be >= 1, got {s.seeds}")
+    require(s, ">= 1", "seeds", "workers")
     axes = {k: [_value(v) for v in _split_top(vals)]
             for k, vals in (_pair(g, "--grid") for g in s.grid)}
     common = {k: _value(v) for k, v in (_pair(x, "--set") for x in s.set)}
@@ -196,8 +200,6 @@ def sweep_main(argv: list[str], prog: str) -> int:
     for col in ("solved", "median steps to solve", "final eval median [IQR]", "median train s"):
         table.add_column(col, justify="right")
     for config in configs:
-        from rlfoundations.experiments.sweep import label_of
-
         rs = [r for r in results if r["label"] == label_of(config)]
         evals = np.array([r["final_eval_mean"] for r in rs], dtype=float)
         steps = [r["solved_at_env_steps"] for r in rs if r["solved"]]

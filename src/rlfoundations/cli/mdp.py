@@ -6,7 +6,6 @@ import json
 import math
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
@@ -71,16 +70,9 @@ def list_main(argv: list[str], prog: str) -> int:
 
 
 def _load(spec: str):
-    from rlfoundations.mdp import examples
-    from rlfoundations.mdp.io import load_json
+    from rlfoundations.mdp.examples import load_mdp
 
-    key = spec.lower().replace("_", "-")
-    if key in examples.EXAMPLES:
-        return examples.make(key)
-    if spec.endswith(".json") or Path(spec).exists():
-        return load_json(spec)
-    raise ValueError(f"unknown MDP {spec!r}: not a built-in name ({', '.join(examples.EXAMPLES)})"
-                     " nor a JSON file")
+    return load_mdp(spec)
 
 
 def _solve(s: SolveSettings):

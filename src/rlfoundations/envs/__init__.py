@@ -1,4 +1,4 @@
-"""Batched environments: ``make_env(env_id, num_envs, seed)``.
+"""Batched environments: ``make_env(env_id, num_envs)``.
 
 Which implementation runs, fastest first (measured on this project's 2-core machine,
 random actions, see benchmarks/env_throughput.py):
@@ -38,19 +38,20 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
         return gym.spec(env_id)
     except gym.error.Error as exc:
         raise ValueError(
-            f"unknown environment {env_id!r}: {str(exc).rstrip('.')}. "
+            f"unknown environment {env_id!r}: {str(exc).rstrip('.?')}. "
             "Try CartPole-v1 or Pendulum-v1; "
             "`python -c \"import gymnasium; gymnasium.pprint_registry()\"` lists them all"
         ) from None
 
 
-def make_env(env_id: str, num_envs: int = 1, seed: int | None = None,
-             native: bool | None = None, **kwargs) -> VectorEnv:
-    """``num_envs`` copies of ``env_id`` as one Gymnasium vector env, seeded from ``seed``.
+def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
+             **kwargs) -> VectorEnv:
+    """``num_envs`` copies of ``env_id`` as one Gymnasium vector env.
 
     ``native`` forces (True) or forbids (False) the numpy-batched implementation; None picks
     it when available and ``num_envs >= NATIVE_MIN_ENVS``. The envs are not reset here:
-    the rollout's first ``reset(seed=seed)`` seeds them (a SyncVectorEnv gives env i seed + i).
+    the rollout's first ``reset(seed=seed)`` seeds them (a SerialVectorEnv or Pendulum batch
+    gives env i seed + i; Gymnasium's CartPoleVectorEnv draws all from one seeded RNG).
     """
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -75,6 +76,4 @@ def make_env(env_id: str, num_envs: int = 1, seed: int | None = None,
     if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
         raise ValueError(f"{env_id}: expected NEXT_STEP autoreset, got "
                          f"{envs.metadata['autoreset_mode']}")
-    if seed is not None:
-        envs.action_space.seed(int(seed))
     return envs

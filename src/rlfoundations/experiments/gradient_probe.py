@@ -87,7 +87,7 @@ def probe(env: str = "CartPole-v1", episodes: int = 64, seed: int = 0, gamma: fl
     """Measure every estimator at ``policy`` (default: a fresh one from ``seed``)."""
     if episodes < 2:
         raise ValueError(f"episodes must be >= 2 to measure a variance, got {episodes}")
-    envs = make_env(env, episodes, seed)
+    envs = make_env(env, episodes)
     if policy is None:
         torch.manual_seed(seed)
         policy = make_policy(envs.single_observation_space, envs.single_action_space)

@@ -64,17 +64,32 @@ def _run_job(job: Job) -> dict:
 
     torch.set_num_threads(1)
     summary = train(job.algo, **job.as_kwargs())
+    if summary.get("interrupted"):  # Ctrl-C stops the sweep, not just this run
+        raise KeyboardInterrupt
     return {"label": job.label, "seed": job.seed, **summary}
 
 
 def _done(job: Job) -> dict | None:
-    path = Path(job.run_dir) / "summary.json"
+    """The summary of a finished earlier run of ``job``, None if there is none.
+
+    A run made with other settings in the same folder is an error, not a result."""
+    run = Path(job.run_dir)
+    path = run / "summary.json"
     if not path.is_file():
         return None
     try:
         summary = json.loads(path.read_text())
-    except json.JSONDecodeError:
+        config = json.loads((run / "config.json").read_text())
+    except (json.JSONDecodeError, FileNotFoundError):
         return None
+    wanted = json.loads(json.dumps({k: v for k, v in job.as_kwargs().items()
+                                    if k not in ("run_dir", "quiet")}))
+    differ = sorted(k for k, v in wanted.items() if config.get(k) != v)
+    if config.get("algo") != job.algo:
+        differ.insert(0, "algo")
+    if differ:
+        raise ValueError(f"{run} holds a run with other settings ({', '.join(differ)}); "
+                         "use another --out folder, or delete it to rerun")
     return None if summary.get("interrupted") else {"label": job.label, "seed": job.seed,
                                                     **summary}
 
@@ -85,7 +100,7 @@ def run_jobs(jobs: list[Job], out: str | Path, workers: int | None = None,
     """Run ``jobs`` (skipping finished ones); their summaries, in job order."""
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
-    workers = workers or max(1, (os.cpu_count() or 1))
+    workers = max(1, os.cpu_count() or 1) if workers is None else workers
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
@@ -141,8 +156,13 @@ def _run_ray(jobs, todo, workers, record, bar, address) -> None:
         raise ValueError("backend 'ray' needs Ray: pip install 'rlfoundations[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(address=address, num_cpus=None if address else workers,
-                 include_dashboard=False, log_to_driver=False)
+        try:
+            ray.init(address=address, num_cpus=None if address else workers,
+                     include_dashboard=False, log_to_driver=False)
+        except ConnectionError as exc:
+            raise ValueError(f"no Ray cluster at {address!r} ({exc}); start one with "
+                             "`ray start --head`, or leave out --ray-address for a local "
+                             "Ray") from None
     try:
         remote = ray.remote(num_cpus=1)(_run_job)
         pending = {remote.remote(jobs[i]): i for i in todo}

@@ -61,6 +61,9 @@ class VarianceSettings:
             raise ValueError(f"seeds must be >= 2 for any statistics, got {self.seeds}")
         if self.last > self.episodes:
             raise ValueError(f"last ({self.last}) cannot exceed episodes ({self.episodes})")
+        if self.probe_episodes == 1 or self.probe_episodes < 0:
+            raise ValueError(f"probe_episodes must be 0 (skip the probe) or >= 2, "
+                             f"got {self.probe_episodes}")
 
 
 def run(s: VarianceSettings, progress: bool = True) -> dict:
@@ -75,8 +78,10 @@ def run(s: VarianceSettings, progress: bool = True) -> dict:
     for arm, flag in ARMS.items():
         rows = [[r["return"] for r in read_progress(j.run_dir, kind="episode")]
                 for j in jobs if j.settings["normalize_returns"] == flag]
-        n = min(len(r) for r in rows)
-        curves[arm] = np.array([r[:n] for r in rows])
+        if any(len(r) != s.episodes for r in rows):
+            raise ValueError(f"{out / 'runs'}: a run has {min(map(len, rows))} episodes, "
+                             f"not {s.episodes}")
+        curves[arm] = np.array(rows)
         final[arm] = curves[arm][:, -s.last:].mean(1)
         auc[arm] = curves[arm].mean(1)
     result = {"settings": vars(s), "arms": {}}

@@ -255,3 +255,18 @@ def make(name: str) -> TabularMDP:
     if key not in EXAMPLES:
         raise ValueError(f"unknown MDP {name!r}; built-in MDPs: {', '.join(EXAMPLES)}")
     return EXAMPLES[key].build()
+
+
+def load_mdp(spec: str) -> TabularMDP:
+    """A built-in MDP by name, or a JSON file (docs/mdp.md) by path."""
+    from pathlib import Path
+
+    from .io import load_json
+
+    key = spec.lower().replace("_", "-")
+    if key in EXAMPLES:
+        return make(key)
+    if spec.endswith(".json") or Path(spec).exists():
+        return load_json(spec)
+    raise ValueError(f"unknown MDP {spec!r}: not a built-in name ({', '.join(EXAMPLES)})"
+                     " nor a JSON file")

@@ -31,6 +31,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from rlfoundations.advantages import discounted_cumsum
+
 from .model import TabularMDP
 from .solvers import policy_evaluation
 
@@ -123,11 +125,7 @@ def sampled_gradients(mdp: TabularMDP, theta, episodes: int, horizon: int,
         s = np.where(alive, successor(s * A + a, rng), s)
         alive = alive & ~mdp.terminal[s]
     states, actions, rewards, valid = (x[:horizon] for x in (states, actions, rewards, valid))
-    G = np.zeros_like(rewards)
-    g = np.zeros(K)
-    for t in range(horizon - 1, -1, -1):
-        g = rewards[t] + gamma * g
-        G[t] = g
+    G = discounted_cumsum(rewards, gamma)  # each column: one episode from t = 0, then zeros
     if weighting == "baseline":
         G = G - policy_evaluation(mdp, pi, method="exact").V[states]
     w = G if weighting == "lesson" else G * (gamma ** np.arange(horizon))[:, None]
