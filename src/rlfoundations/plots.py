@@ -36,11 +36,15 @@ def save_figure(fig, path: str | Path) -> Path:
 
 
 def learning_curve(returns, path: str | Path, window: int = 50, title: str = "",
-                   target: float | None = None) -> Path:
-    """Raw returns (faint) and their ``window``-episode moving average, per episode."""
+                   target: float | None = None, evals=()) -> Path:
+    """Raw returns (faint) and their ``window``-episode moving average, per episode;
+    ``evals``: (episode, mean) of the deterministic evaluations, drawn as points."""
     fig, ax = plt.subplots(figsize=(10, 4))
     ax.plot(returns, alpha=0.3, label="Raw")
     ax.plot(moving_average(returns, window), label=f"{window}-episode average")
+    if len(evals):
+        x, y = zip(*evals, strict=True)
+        ax.plot(x, y, "o", ms=4, color="C2", label="evaluation (deterministic)")
     if target is not None:
         ax.axhline(target, color="grey", ls="--", lw=1, label=f"target {target:g}")
     ax.set_xlabel("Episode")

@@ -121,7 +121,8 @@ class Trainer:
             r = evaluator()
             last_eval = (float(r.mean()), float(r.std()))
             self.log.add(kind="eval", env_steps=env_steps, wall_s=train_s,
-                         eval_mean=last_eval[0], eval_std=last_eval[1])
+                         eval_mean=last_eval[0], eval_std=last_eval[1],
+                         episodes_so_far=episodes)
             if self.target is not None and last_eval[0] >= self.target and solved_at[0] is None:
                 solved_at = (env_steps, train_s)
 
@@ -182,9 +183,11 @@ class Trainer:
         self.log.flush()
         save_modules(self.run_dir / MODEL_FILE, self.agent.modules())
         if returns:
+            evals = [(r["episodes_so_far"], r["eval_mean"]) for r in self.log.rows
+                     if r["kind"] == "eval"]
             learning_curve(returns, self.run_dir / "learning_curve.png",
                            title=f"{self.algo_name} on {self.s.env} (seed {self.s.seed})",
-                           target=self.target)
+                           target=self.target, evals=evals)
 
 
 class _Progress:
