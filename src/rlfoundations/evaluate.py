@@ -33,9 +33,14 @@ class Evaluator:
 def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
                max_frames: int = 1000, fps: int = 30) -> tuple[Path, float]:
     """One deterministic episode rendered to an animated GIF; returns (path, its return)."""
+    import os
+
     import gymnasium as gym
     import imageio.v3 as iio
 
+    # rgb_array rendering needs no screen; without this pygame's SDL looks for one and
+    # prints an error on a headless machine
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     env = gym.make(env_id, render_mode="rgb_array")
     actor = NumpyActor(policy, np.random.default_rng(seed), env.action_space)
     obs, _ = env.reset(seed=seed)
