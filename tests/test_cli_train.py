@@ -52,14 +52,21 @@ def test_train_reinforce_cartpole_writes_run_dir(tmp_path, capsys):
 
 def test_train_pendulum_uses_gaussian_policy(tmp_path, capsys):
     run = tmp_path / "pend"
+    # --preset none: the lesson's settings exactly (exercise 3), not the Pendulum preset
     code, out, _ = run_cli(capsys, "train", "reinforce", "--env", "Pendulum-v1", "--episodes",
-                           "2", "--quiet", "--run-dir", str(run), "--eval-episodes", "2")
+                           "2", "--quiet", "--run-dir", str(run), "--eval-episodes", "2",
+                           "--preset", "none")
     assert code == 0
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["env_steps"] == 400  # Pendulum episodes are always 200 steps
     assert summary["final_eval_mean"] < 0
-    policy, _ = load_policy(run)
+    policy, config = load_policy(run)
     assert policy.act_dim == 1 and not policy.discrete
+    assert (config["num_envs"], config["lr"], config["gamma"]) == (1, 1e-3, 0.99)
+    from rlfoundations.trainer import settings_for
+
+    preset = settings_for("reinforce", env="Pendulum-v1")
+    assert (preset.num_envs, preset.episodes_per_update, preset.gamma) == (16, 16, 0.9)
 
 
 @pytest.mark.parametrize("args, message", [

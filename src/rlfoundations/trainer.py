@@ -194,6 +194,8 @@ class _Progress:
     """A rich progress bar over the budget: episodes (REINFORCE) or env steps."""
 
     def __init__(self, algo: str, s: TrainSettings, quiet: bool):
+        """Shown: the budget done, the mean return of the last 50 episodes, the latest
+        evaluation's mean, and training throughput."""
         self.bar = None
         if quiet:
             return
@@ -202,9 +204,9 @@ class _Progress:
         self.by_episodes = hasattr(s, "episodes")
         total = s.episodes if self.by_episodes else s.total_timesteps
         unit = "episodes" if self.by_episodes else "steps"
-        self.bar = Progress(TextColumn(f"{algo} {s.env}"), BarColumn(), MofNCompleteColumn(),
-                            TextColumn(unit + " {task.fields[info]}"), transient=False,
-                            console=_stderr_console())
+        self.bar = Progress(TextColumn(f"{algo} {s.env}"), BarColumn(bar_width=16),
+                            MofNCompleteColumn(), TextColumn(unit + " {task.fields[info]}"),
+                            transient=False, console=_stderr_console())
         self.task = self.bar.add_task("train", total=total, info="")
         self.bar.start()
         self.last = 0.0
@@ -214,8 +216,9 @@ class _Progress:
             return
         self.last = time.perf_counter()
         mean = float(np.mean(returns[-50:])) if returns else float("nan")
-        info = (f"| return(50) {mean:7.1f} | eval {eval_mean:7.1f} | "
-                f"{env_steps / max(train_s, 1e-9):,.0f} steps/s")
+        shown = "-" if eval_mean != eval_mean else f"{eval_mean:.0f}"  # NaN: none yet
+        info = (f"return {mean:.0f} eval {shown} "
+                f"{env_steps / max(train_s, 1e-9) / 1000:.0f}k steps/s")
         self.bar.update(self.task, completed=episodes if self.by_episodes else env_steps,
                         info=info)
 
