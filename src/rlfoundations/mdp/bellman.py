@@ -29,7 +29,7 @@ except ImportError:  # pragma: no cover - scipy internals moved; public fallback
     _csr_matvec = _coo_tocsr = None
 
 L2_BYTES = 1 << 20  # target bytes of V per column block (half of a 2 MiB L2)
-PARALLEL_NNZ = 200_000  # below this, one thread
+PARALLEL_NNZ = 1_000_000  # below this, one thread (2 threads: 1.7-2.7x slower at 0.2M-0.5M nnz)
 _POOL: ThreadPoolExecutor | None = None
 
 
@@ -185,9 +185,15 @@ def bellman_backup(mdp, V: np.ndarray, out: np.ndarray | None = None) -> np.ndar
     if V.shape != (mdp.S,):
         raise ValueError(f"V must have shape (S,) = ({mdp.S},); got {V.shape}")
     # One pass: Q starts as R and the kernel adds P @ (gamma V) (gamma scales S numbers,
-    # not S*A).
-    flat = operator(mdp).matvec(mdp.gamma * V, None if out is None else out.reshape(-1),
-                                init=mdp._R_eff.reshape(-1))
+    # not S*A). gamma V = 0 (V_0 = 0, or gamma = 0) needs no pass over P: Q = R exactly.
+    gV = mdp.gamma * V
+    R = mdp._R_eff.reshape(-1)
+    if not gV.any():
+        flat = R.copy() if out is None else out.reshape(-1)
+        if out is not None:
+            np.copyto(flat, R)
+    else:
+        flat = operator(mdp).matvec(gV, None if out is None else out.reshape(-1), init=R)
     Q = flat.reshape(mdp.S, mdp.A)
     if mdp.has_mask:
         Q[~mdp._q_mask] = -np.inf

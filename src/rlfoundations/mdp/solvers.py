@@ -20,9 +20,18 @@ and, when every row of P sums to 1 (no terminal states), the tighter bounds of M
 
     T V + c min_s d(s)  <=  V*  <=  T V + c max_s d(s)                           (span bound)
 
-Value iteration returns V = T V_k + c (max d + min d) / 2, whose error is at most
-c (max d - min d) / 2; it stops as soon as that bound (or the sup bound, with terminal
-states) is <= tol, so ||V - V*||_inf <= tol. ``result.bound`` reports the bound reached.
+Since T V >= V + min_s d(s) componentwise (and <= V + max d), the span bound also reads,
+at the point V itself,
+
+    V + min_s d(s) / (1 - gamma)  <=  V*  <=  V + max_s d(s) / (1 - gamma)      (span bound at V)
+
+Value iteration stops as soon as a bound (the sup bound, with terminal states) is <= tol,
+so ||V - V*||_inf <= tol; ``result.bound`` reports the bound reached. With the span bound it
+returns, if (max d - min d) / (2 (1 - gamma)) <= tol, V_k + (max d + min d) / (2 (1 - gamma)),
+whose Q is Q_k + gamma (max d + min d) / (2 (1 - gamma)), with Q_k the backup that gave
+T V_k (exact when the rows of P sum to 1, as the span bound assumes: construction allows
+|sum - 1| <= 1e-8), so the final Q, policy and residual cost no extra backup; else
+T V_k + c (max d + min d) / 2 (error at most c (max d - min d) / 2) and one more backup.
 
 gamma = 1 (episodic MDPs with terminal states): there is no contraction; the iterative
 methods stop when ||V_{k+1} - V_k||_inf <= tol, which is *not* a bound on the error
@@ -93,12 +102,24 @@ def _onehot(actions: np.ndarray, A: int) -> np.ndarray:
     return pi
 
 
+def _greedy(Q: np.ndarray) -> np.ndarray:
+    """greedy_policy(Q) (ties to the lowest action index) without its O(S A) input checks.
+
+    numpy's argmax picks a row's first NaN, so if the chosen Q of every row is > -inf, Q
+    holds no NaN and every state has an available action: the result is exactly
+    greedy_policy's. Otherwise greedy_policy runs and raises its own error."""
+    best = np.argmax(Q, axis=1)
+    if not (Q[np.arange(Q.shape[0]), best] > -np.inf).all():
+        return greedy_policy(Q)
+    return _onehot(best, Q.shape[1])
+
+
 def _final(mdp: TabularMDP, V: np.ndarray, **kw) -> SolveResult:
     """Q = backup(V), the greedy policy and the residual ||T V - V|| at the returned V."""
     Q = bellman_backup(mdp, V)
     TV = max_over_actions(mdp, Q)
     residual = float(np.max(np.abs(TV - V), initial=0.0))
-    return SolveResult(V=V, Q=Q, policy=greedy_policy(Q), residual=residual,
+    return SolveResult(V=V, Q=Q, policy=_greedy(Q), residual=residual,
                        gamma=mdp.gamma, **kw)
 
 
@@ -286,8 +307,10 @@ def value_iteration(
         V_{k+1}(s) = max_a [R(s,a) + gamma sum_s' P(s'|s,a) V_k(s')],   V_0 = 0 (or V0)
 
     Stops when the bound of the module docstring guarantees ||V - V*||_inf <= tol (for
-    gamma < 1; with ``extrapolate`` and no terminal states the returned V is MacQueen's
-    midpoint V_k + c (max d + min d) / 2, else V_k). gamma = 1: stops when
+    gamma < 1; with ``extrapolate`` and no terminal states the returned V is the midpoint
+    of MacQueen's bounds, at V_k (V_k + (max d + min d) / (2 (1 - gamma))) when that is
+    within tol, else at V_{k+1} (V_{k+1} + c (max d + min d) / 2); else V_k, the last
+    iterate). V_0 = 0 makes the first backup Q_0 = R, with no pass over P. gamma = 1: stops when
     ||V_{k+1} - V_k||_inf <= tol (no bound). ``iterations=K`` runs exactly K sweeps and
     returns V_K (the lesson's exercise). ``trace=True`` keeps V_0, ..., V_k.
     """
@@ -314,6 +337,22 @@ def value_iteration(
         max_over_actions(mdp, Q, out=Vn)
         np.subtract(Vn, V, out=d)
         d_max, d_min = float(d.max()), float(d.min())
+        if (iterations is None and span and gamma < 1.0
+                and (d_max - d_min) / (2.0 * (1.0 - gamma)) <= tol):
+            # The span bound read at V_k (module docstring): return V_k + shift, whose Q is
+            # Q_k + gamma shift since every row of P sums to 1, so no extra backup.
+            shift = (d_max + d_min) / (2.0 * (1.0 - gamma))
+            bound = (d_max - d_min) / (2.0 * (1.0 - gamma))
+            if trace:
+                traj.append(Vn.copy())
+            V += shift
+            Q += gamma * shift
+            TV = max_over_actions(mdp, Q, out=Vn)
+            residual = float(np.max(np.abs(TV - V), initial=0.0))
+            return SolveResult(V=V.copy(), Q=Q.copy(), policy=_greedy(Q),
+                               residual=residual, gamma=gamma, iterations=k,
+                               bound=float(bound), converged=True, method="value-iteration",
+                               trace=np.array(traj) if trace else None)
         V, Vn = Vn, V
         if trace:
             traj.append(V.copy())
