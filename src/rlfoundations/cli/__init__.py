@@ -3,12 +3,13 @@
 A small dispatcher picks the command from the first words of argv; each command parses
 its own options with tyro from a typed settings dataclass, whose field docstrings are
 its ``--help``. Bad input (ValueError, TypeError, FileNotFoundError) becomes one line on
-stderr and exit code 2, with no traceback.
+stderr and exit code 2, with no traceback (set RLF_DEBUG=1 to see it).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -64,6 +65,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             try:
                 return int(func(args[n:], "rlf " + " ".join(words)) or 0)
             except USER_ERRORS as exc:
+                if os.environ.get("RLF_DEBUG"):
+                    raise
                 print(f"rlf: error: {exc}", file=sys.stderr)
                 return 2
             except KeyboardInterrupt:
