@@ -108,6 +108,6 @@ class ActorCritic:
         """GAE advantages, value targets and V(s_t), each (T, N)."""
         v = values_of(self.value, batch.obs)
         rewards = batch.rewards * self.s.reward_scale
-        adv, returns = gae(rewards, v[:-1], v[1:], batch.terminated, batch.truncated,
-                           self.s.gamma, self.s.gae_lambda)
-        return adv, returns, v[:-1]
+        advantages, returns = gae(rewards, v[:-1], v[1:], batch.terminated, batch.truncated,
+                                  self.s.gamma, self.s.gae_lambda)
+        return advantages, returns, v[:-1]
