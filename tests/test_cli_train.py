@@ -162,3 +162,12 @@ def test_final_evaluation_is_not_repeated(tmp_path):
           num_envs=8, n_steps=256, run_dir=str(tmp_path / "e"))
     evals = read_progress(tmp_path / "e", kind="eval")
     assert len({r["env_steps"] for r in evals}) == len(evals)
+
+
+def test_mdp_solve_plot(tmp_path, capsys):
+    grid, trace = tmp_path / "grid.png", tmp_path / "trace.png"
+    assert main(["mdp", "solve", "gridworld", "--plot", str(grid)]) == 0
+    assert main(["mdp", "solve", "three-state", "--iterations", "3", "--show-trace",
+                 "--plot", str(trace)]) == 0
+    assert grid.read_bytes()[:4] == b"\x89PNG" and trace.read_bytes()[:4] == b"\x89PNG"
+    assert "plot written to" in capsys.readouterr().err

@@ -65,3 +65,47 @@ def overlay(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
     ax.set_title(title)
     ax.legend(fontsize="small")
     return save_figure(fig, path)
+
+
+def value_plot(V, path: str | Path, title: str = "", grid: tuple[int, int] | None = None,
+               labels=None, trace=None, names=None) -> Path:
+    """V (S,) drawn as a heatmap on ``grid`` (with ``labels``, e.g. the policy's arrows, in
+    the cells) or as bars; with ``trace`` (k+1, S), V_k against k beside it."""
+    V = np.asarray(V, dtype=float)
+    panels = 2 if trace is not None else 1
+    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels + 1, 4.5), squeeze=False)
+    ax = axes[0, 0]
+    if grid is not None:
+        rows, cols = grid
+        cells = V[: rows * cols].reshape(rows, cols)
+        im = ax.imshow(cells, cmap="viridis")
+        fig.colorbar(im, ax=ax, shrink=0.8, label="V(s)")
+        lo, hi = np.nanmin(cells), np.nanmax(cells)
+        for i in range(rows):
+            for j in range(cols):
+                s = i * cols + j
+                text = f"{cells[i, j]:.2f}" + (f"\n{labels[s]}" if labels is not None else "")
+                dark = cells[i, j] < lo + 0.5 * (hi - lo)
+                ax.text(j, i, text, ha="center", va="center", fontsize=8,
+                        color="white" if dark else "black")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    else:
+        ax.bar(np.arange(len(V)), V, color="C0")
+        ax.set_xlabel("state")
+        ax.set_ylabel("V(s)")
+        if names is not None and len(V) <= 30:
+            ax.set_xticks(np.arange(len(V)), names, rotation=90 if len(V) > 8 else 0)
+    ax.set_title(title)
+    if trace is not None:
+        trace = np.asarray(trace, dtype=float)
+        ax2 = axes[0, 1]
+        shown = trace if trace.shape[1] <= 30 else trace[:, :: max(1, trace.shape[1] // 30)]
+        ax2.plot(np.arange(len(trace)), shown, lw=1)
+        if names is not None and shown is trace and trace.shape[1] <= 10:
+            ax2.legend(names, fontsize="small")
+        ax2.set_xlabel("iteration k")
+        ax2.set_ylabel("V_k(s)")
+        ax2.set_title("the trace, one line per state" + (" (a sample)" if shown is not trace
+                                                          else ""))
+    return save_figure(fig, path)

@@ -47,6 +47,9 @@ class SolveSettings:
     """print V_1 .. V_K (value iteration, iterative evaluation)"""
     json: bool = False
     """print one JSON object: V, Q, policy, iterations, residual (and trace)"""
+    plot: str | None = None
+    """also write a PNG here: V (on the grid, with the policy, for gridworlds), and the
+    trace V_k against k with --show-trace"""
 
 
 def list_main(argv: list[str], prog: str) -> int:
@@ -209,4 +212,11 @@ def solve_main(argv: list[str], prog: str) -> int:
         sys.stdout.write(_as_json(model, res, settings) + "\n")
     else:
         _print_human(model, res, settings)
+    if settings.plot:
+        from rlfoundations.plots import value_plot
+
+        arrows = [_policy_text(model, row) for row in res.policy]
+        path = value_plot(res.V, settings.plot, f"{model.name}: {res.method}", model.grid,
+                          arrows, res.trace if settings.show_trace else None, model.states())
+        print(f"plot written to {path}", file=sys.stderr)
     return 0
