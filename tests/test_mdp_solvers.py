@@ -302,3 +302,19 @@ def test_sparse_stacked_input_solves_like_dense():
     dense = _random_mdp(rng, 7, 3, 0.8)
     stacked = TabularMDP(sp.csr_matrix(dense.P), dense.R, 0.8)
     np.testing.assert_allclose(value_iteration(stacked).V, value_iteration(dense).V)
+
+
+def test_span_bound_not_used_when_rows_are_only_nearly_stochastic():
+    """Rows off by 9e-9 (accepted by the model) break T(V + c) = T V + gamma c; the span
+    bound would then be off by ~650x tol here, so value iteration must use the sup norm."""
+    from rlfoundations.mdp import TabularMDP, policy_iteration, value_iteration
+
+    e = 9e-9
+    P = np.array([[[0.5, 0.5 - e], [0.3, 0.7]], [[1 - e, 0.0], [0.0, 1.0]]])
+    R = np.array([[1000.0, 990.0], [1001.0, 0.0]])
+    mdp = TabularMDP(P, R, 0.999)
+    assert mdp.row_sum_error == pytest.approx(9e-9, rel=1e-3)
+    res = value_iteration(mdp, tol=1e-6)
+    exact = policy_iteration(mdp).V
+    # within the bound, up to float rounding at |V| ~ 1e6 (about 1e-6 relative to 1e12)
+    assert np.abs(res.V - exact).max() <= res.bound + 1e-12 * np.abs(exact).max()

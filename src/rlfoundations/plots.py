@@ -8,6 +8,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rlfoundations.runs import atomic_write  # noqa: E402
@@ -73,7 +74,8 @@ def value_plot(V, path: str | Path, title: str = "", grid: tuple[int, int] | Non
     the cells) or as bars; with ``trace`` (k+1, S), V_k against k beside it."""
     V = np.asarray(V, dtype=float)
     panels = 2 if trace is not None else 1
-    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels + 1, 4.5), squeeze=False)
+    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels + 1, 4.5), squeeze=False,
+                             layout="constrained")
     ax = axes[0, 0]
     if grid is not None:
         rows, cols = grid
@@ -90,6 +92,10 @@ def value_plot(V, path: str | Path, title: str = "", grid: tuple[int, int] | Non
                         color="white" if dark else "black")
         ax.set_xticks([])
         ax.set_yticks([])
+    elif len(V) > 200:  # too many bars to read: the distribution instead
+        ax.hist(V, bins=50, color="C0")
+        ax.set_xlabel("V(s)")
+        ax.set_ylabel("states")
     else:
         ax.bar(np.arange(len(V)), V, color="C0")
         ax.set_xlabel("state")
@@ -104,6 +110,7 @@ def value_plot(V, path: str | Path, title: str = "", grid: tuple[int, int] | Non
         ax2.plot(np.arange(len(trace)), shown, lw=1)
         if names is not None and shown is trace and trace.shape[1] <= 10:
             ax2.legend(names, fontsize="small")
+        ax2.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
         ax2.set_xlabel("iteration k")
         ax2.set_ylabel("V_k(s)")
         ax2.set_title("the trace, one line per state" + (" (a sample)" if shown is not trace

@@ -215,10 +215,9 @@ class _Progress:
         if self.bar is None or time.perf_counter() - self.last < 0.1:
             return
         self.last = time.perf_counter()
-        mean = float(np.mean(returns[-50:])) if returns else float("nan")
-        shown = "-" if eval_mean != eval_mean else f"{eval_mean:.0f}"  # NaN: none yet
-        info = (f"return {mean:.0f} eval {shown} "
-                f"{env_steps / max(train_s, 1e-9) / 1000:.0f}k steps/s")
+        mean = f"{np.mean(returns[-50:]):.4g}" if returns else "-"
+        shown = "-" if eval_mean != eval_mean else f"{eval_mean:.4g}"  # NaN: none yet
+        info = f"return {mean} eval {shown} {env_steps / max(train_s, 1e-9):,.0f} steps/s"
         self.bar.update(self.task, completed=episodes if self.by_episodes else env_steps,
                         info=info)
 

@@ -65,7 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             try:
                 return int(func(args[n:], "rlf " + " ".join(words)) or 0)
             except USER_ERRORS as exc:
-                if os.environ.get("RLF_DEBUG"):
+                if os.environ.get("RLF_DEBUG", "").lower() in ("1", "true", "yes"):
                     raise
                 print(f"rlf: error: {exc}", file=sys.stderr)
                 return 2

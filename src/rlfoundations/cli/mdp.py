@@ -215,7 +215,8 @@ def solve_main(argv: list[str], prog: str) -> int:
     if settings.plot:
         from rlfoundations.plots import value_plot
 
-        arrows = [_policy_text(model, row) for row in res.policy]
+        arrows = ["·" if model.terminal[i] else _policy_text(model, row)
+                  for i, row in enumerate(res.policy)]
         path = value_plot(res.V, settings.plot, f"{model.name}: {res.method}", model.grid,
                           arrows, res.trace if settings.show_trace else None, model.states())
         print(f"plot written to {path}", file=sys.stderr)

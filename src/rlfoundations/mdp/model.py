@@ -159,6 +159,10 @@ class TabularMDP:
                      "action") if abs(sums[row]) <= ROW_SUM_TOL else ""
             raise ValueError(f"{self._row_label(row)} sums to {sums[row]:.10g}, not 1 "
                              f"(tolerance {ROW_SUM_TOL:g}){extra}")
+        # How far the live rows are from summing to 1 (within ROW_SUM_TOL, by the check
+        # above): the span bounds of value iteration hold only when this is ~0.
+        live = ~ignored
+        self.row_sum_error = float(np.max(np.abs(sums[live] - 1.0), initial=0.0))
 
     def _build_effective(self) -> None:
         """P_eff, R_eff: rows of terminal states and unavailable actions zeroed."""

@@ -86,6 +86,17 @@ class SolveResult:
 
 
 # ------------------------------------------------------------------ helpers
+
+SPAN_ROW_SUM_TOL = 1e-12
+
+
+def _span_ok(mdp: TabularMDP) -> bool:
+    """Whether the span (MacQueen) bounds hold: no terminal states, and every live row of P
+    sums to 1 to 1e-12. They need T(V + c) = T V + gamma c; with rows off by the 1e-8 the
+    model accepts, the error gamma c 1e-8 / (1 - gamma) can exceed tol, so such models
+    use the sup-norm bound, which holds for any substochastic P."""
+    return not mdp.terminal.any() and mdp.row_sum_error <= SPAN_ROW_SUM_TOL
+
 def _stop_bound(d_max: float, d_min: float, gamma: float, span: bool) -> tuple[float, float]:
     """(bound on ||V' - V*||, shift) for V' = T V + shift, from d = T V - V."""
     if gamma >= 1.0:
@@ -245,7 +256,7 @@ def _iterate_policy(mdp, P_pi, R_pi, tol, max_iter, inplace, iterations, trace):
     gamma, S = mdp.gamma, mdp.S
     V = np.zeros(S)
     traj = [V.copy()] if trace else None
-    span = not mdp.terminal.any() and not inplace
+    span = _span_ok(mdp) and not inplace
     if inplace:
         lower = sp.csr_matrix(sp.tril(P_pi, k=-1, format="csr") * (-gamma)
                               + sp.eye_array(S, format="csr"))
@@ -325,7 +336,7 @@ def value_iteration(
     if V.shape != (S,):
         raise ValueError(f"V0 must have shape (S,) = ({S},); got {V.shape}")
     V[mdp.terminal] = 0.0
-    span = extrapolate and not mdp.terminal.any()
+    span = extrapolate and _span_ok(mdp)
     qbuf, Vn, d = np.empty(S * A), np.empty(S), np.empty(S)
     traj = [V.copy()] if trace else None
     limit = iterations if iterations is not None else max_iter
@@ -439,7 +450,7 @@ def modified_policy_iteration(
     gamma, S, A = mdp.gamma, mdp.S, mdp.A
     if gamma >= 1.0:
         _check_episodic(mdp)
-    span = not mdp.terminal.any()
+    span = _span_ok(mdp)
     V = np.zeros(S)
     qbuf, TV = np.empty(S * A), np.empty(S)
     traj = [V.copy()] if trace else None
