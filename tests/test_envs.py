@@ -34,3 +34,14 @@ def test_serial_env_matches_gymnasium_sync_vector_env():
         s1, s2 = ours.step(a), ref.step(a)
         for x, y in zip(s1[:4], s2[:4], strict=True):
             np.testing.assert_array_equal(x, y)
+
+
+def test_missing_env_dependency_is_a_clear_error():
+    try:
+        import Box2D  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("Box2D is installed here")
+    with pytest.raises(ValueError, match="LunarLander-v3 needs a package that is not installed"):
+        make_env("LunarLander-v3", 1)

@@ -57,6 +57,18 @@ def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     spec = check_env_id(env_id)
     num_envs = int(num_envs)
+    try:
+        envs = _build(env_id, spec, num_envs, native, kwargs)
+    except gym.error.DependencyNotInstalled as exc:
+        raise ValueError(f"{env_id} needs a package that is not installed: {exc}") from None
+    if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
+        raise ValueError(f"{env_id}: expected NEXT_STEP autoreset, got "
+                         f"{envs.metadata['autoreset_mode']}")
+    return envs
+
+
+def _build(env_id: str, spec, num_envs: int, native: bool | None, kwargs: dict) -> VectorEnv:
+    """The vector env itself: native batch, Gymnasium's vector entry point, or serial."""
     use_native = num_envs >= NATIVE_MIN_ENVS if native is None else native
     envs: VectorEnv | None = None
     if use_native:
@@ -73,7 +85,4 @@ def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
             return gym.make(env_id, disable_env_checker=True, **kwargs)
 
         envs = SerialVectorEnv([thunk] * num_envs)
-    if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
-        raise ValueError(f"{env_id}: expected NEXT_STEP autoreset, got "
-                         f"{envs.metadata['autoreset_mode']}")
     return envs
