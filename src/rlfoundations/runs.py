@@ -21,10 +21,10 @@ import math
 import os
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
-from safetensors.torch import load as st_load
-from safetensors.torch import save as st_save
+if TYPE_CHECKING:
+    import torch
 
 MODEL_FILE = "model.safetensors"
 _UMASK = os.umask(0)
@@ -132,6 +132,8 @@ def save_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
 
     Shared tensors (a shared trunk) are stored under each name as separate copies.
     """
+    from safetensors.torch import save as st_save  # here: the tabular side never needs torch
+
     tensors = {f"{name}.{k}": v.detach().clone().contiguous()
                for name, m in modules.items() for k, v in m.state_dict().items()}
     atomic_write(path, st_save(tensors))
@@ -139,6 +141,8 @@ def save_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
 
 def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
     """Load parameters saved by ``save_modules`` into ``modules`` (strict)."""
+    from safetensors.torch import load as st_load
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found")

@@ -31,8 +31,6 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from rlfoundations.advantages import discounted_cumsum
-
 from .model import TabularMDP
 from .solvers import policy_evaluation
 
@@ -125,6 +123,9 @@ def sampled_gradients(mdp: TabularMDP, theta, episodes: int, horizon: int,
         s = np.where(alive, successor(s * A + a, rng), s)
         alive = alive & ~mdp.terminal[s]
     states, actions, rewards, valid = (x[:horizon] for x in (states, actions, rewards, valid))
+    # (imported here: rlfoundations.advantages brings torch, which the tabular side avoids)
+    from rlfoundations.advantages import discounted_cumsum
+
     G = discounted_cumsum(rewards, gamma)  # each column: one episode from t = 0, then zeros
     if weighting == "baseline":
         G = G - policy_evaluation(mdp, pi, method="exact").V[states]

@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -213,14 +212,6 @@ def to_dict(mdp: TabularMDP) -> dict[str, Any]:
 
 def save_json(mdp: TabularMDP, path: str | os.PathLike) -> None:
     """Write ``mdp`` as JSON, atomically (a temporary file, then os.replace)."""
-    path = Path(path)
-    text = json.dumps(to_dict(mdp), indent=1)
-    fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from rlfoundations.runs import atomic_write
+
+    atomic_write(path, json.dumps(to_dict(mdp), indent=1) + "\n")
