@@ -27,10 +27,10 @@ class EvalSettings:
 
 def main(argv: list[str], prog: str) -> int:
     from rlfoundations.evaluate import Evaluator, load_policy, record_gif
+    from rlfoundations.settings import require
 
     s = tyro.cli(EvalSettings, args=argv, prog=prog)
-    if s.episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {s.episodes}")
+    require(s, ">= 1", "episodes")
     policy, config = load_policy(s.run_dir)
     evaluator = Evaluator(policy, config["env"], s.episodes, s.seed)
     returns = evaluator()

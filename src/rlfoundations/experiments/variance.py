@@ -24,6 +24,7 @@ from scipy import stats as sps
 from rlfoundations.experiments import stats
 from rlfoundations.experiments.sweep import make_jobs, run_jobs
 from rlfoundations.runs import read_progress, write_json
+from rlfoundations.settings import require
 
 ARMS = {"normalized": True, "raw": False}
 
@@ -54,9 +55,7 @@ class VarianceSettings:
     """Output folder: runs, variance.json, curves.png."""
 
     def validate(self) -> None:
-        for name in ("seeds", "episodes", "last", "window", "workers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self, ">= 1", "seeds", "episodes", "last", "window", "workers")
         if self.seeds < 2:
             raise ValueError(f"seeds must be >= 2 for any statistics, got {self.seeds}")
         if self.last > self.episodes:
