@@ -4,11 +4,12 @@ import pytest
 import torch
 
 from rlfoundations import train
+from rlfoundations.algos import A2C, PPO
 from rlfoundations.algos.ppo import clipped_surrogate
 from rlfoundations.envs.serial import SerialVectorEnv
 from rlfoundations.rollout import Collector
-from rlfoundations.settings import load_preset
-from rlfoundations.trainer import algorithm, settings_for
+from rlfoundations.settings import A2CSettings, PPOSettings, load_preset
+from rlfoundations.trainer import settings_for
 from tests.conftest import CountingEnv
 
 
@@ -47,14 +48,13 @@ def test_truncation_bootstraps_on_a_tiny_env(terminate):
             return CountingEnv(length=3)
         return gym.wrappers.TimeLimit(CountingEnv(terminate=False), 3)
 
-    algo, settings_cls = algorithm("a2c")
-    s = settings_cls(env="CartPole-v1", num_envs=1, n_steps=4, gamma=0.5, gae_lambda=1.0)
+    s = A2CSettings(env="CartPole-v1", num_envs=1, n_steps=4, gamma=0.5, gae_lambda=1.0)
     envs = SerialVectorEnv([thunk])
-    agent = algo(s, envs.single_observation_space, envs.single_action_space,
+    agent = A2C(s, envs.single_observation_space, envs.single_action_space,
                  np.random.default_rng(0))
     agent.value = ConstantValue(10.0)
     batch = Collector(envs, agent.actor, seed=0).steps(4)
-    adv, returns, values = agent.advantages(batch)
+    adv, returns, values = agent.advantages(batch, s.gae_lambda)
     expected = [-7.25, -6.5, -7.0] if terminate else [-6.0, -4.0, -2.0]
     np.testing.assert_allclose(adv[:3, 0], expected)
     assert not batch.valid[3, 0]  # the autoreset step
@@ -69,25 +69,25 @@ def test_presets_are_used_by_default_and_overridable():
 
 
 def test_user_preset_file_is_validated(tmp_path):
-    cls = algorithm("ppo")[1]
+    cls = PPOSettings
     good = tmp_path / "good.json"
     good.write_text('{"n_steps": 16, "hidden": [32, 32], "target_kl": null}')
-    assert load_preset(cls, "ppo", "CartPole-v1", str(good)) == {
+    assert load_preset(cls, "CartPole-v1", str(good)) == {
         "n_steps": 16, "hidden": (32, 32), "target_kl": None}
     bad_key = tmp_path / "bad_key.json"
     bad_key.write_text('{"n_step": 16}')
     with pytest.raises(ValueError, match="unknown setting 'n_step'"):
-        load_preset(cls, "ppo", "CartPole-v1", str(bad_key))
+        load_preset(cls, "CartPole-v1", str(bad_key))
     bad_type = tmp_path / "bad_type.json"
     bad_type.write_text('{"n_steps": "many"}')
-    with pytest.raises(TypeError, match="setting 'n_steps' must be int"):
-        load_preset(cls, "ppo", "CartPole-v1", str(bad_type))
+    with pytest.raises(TypeError, match="setting 'n_steps': input should be a valid integer"):
+        load_preset(cls, "CartPole-v1", str(bad_type))
     not_json = tmp_path / "x.json"
     not_json.write_text("{")
     with pytest.raises(ValueError, match="not valid JSON"):
-        load_preset(cls, "ppo", "CartPole-v1", str(not_json))
+        load_preset(cls, "CartPole-v1", str(not_json))
     with pytest.raises(FileNotFoundError, match="neither a file nor a built-in"):
-        load_preset(cls, "ppo", "CartPole-v1", str(tmp_path / "missing.json"))
+        load_preset(cls, "CartPole-v1", str(tmp_path / "missing.json"))
 
 
 @pytest.mark.parametrize("algo", ["a2c", "ppo"])
@@ -100,10 +100,9 @@ def test_short_runs_on_both_envs(algo, shared):
 
 
 def test_shared_trunk_shares_parameters():
-    algo, settings_cls = algorithm("ppo")
-    s = settings_cls(shared_trunk=True)
+    s = PPOSettings(shared_trunk=True)
     space = gym.spaces.Box(-1, 1, (4,), np.float32)
-    agent = algo(s, space, gym.spaces.Discrete(2), np.random.default_rng(0))
+    agent = PPO(s, space, gym.spaces.Discrete(2), np.random.default_rng(0))
     assert agent.policy.net[0].weight is agent.value.net[0].weight
     n_policy = sum(p.numel() for p in agent.policy.parameters())
     assert sum(p.numel() for p in agent.params) == n_policy + 64 + 1  # plus the value head
@@ -139,12 +138,18 @@ def test_batch_of_only_autoreset_steps_is_not_learned_from():
 
 
 @pytest.mark.parametrize("bad, match", [
-    ({"target_kl": 0.0}, "target_kl must be > 0"),
-    ({"clip_range_vf": -1.0}, "clip_range_vf must be > 0"),
-    ({"vf_coef": -0.5}, "vf_coef must be >= 0"),
-    ({"ent_coef": -0.01}, "ent_coef must be >= 0"),
-    ({"hidden": ()}, "hidden must be one or more positive layer sizes"),
-    ({"n_steps": 0}, "n_steps must be >= 1"),
+    ({"target_kl": 0.0}, "'target_kl': input should be greater than 0"),
+    ({"clip_range_vf": -1.0}, "'clip_range_vf': input should be greater than 0"),
+    ({"vf_coef": -0.5}, "'vf_coef': input should be greater than or equal to 0"),
+    ({"ent_coef": -0.01}, "'ent_coef': input should be greater than or equal to 0"),
+    ({"hidden": ()}, "'hidden': tuple should have at least 1 item"),
+    ({"hidden": (64, 0)}, "'hidden.1': input should be greater than or equal to 1"),
+    ({"n_steps": 0}, "'n_steps': input should be greater than or equal to 1"),
+    ({"lr": float("inf")}, "'lr': input should be a finite number"),
+    ({"log_std_init": float("nan")}, "'log_std_init': input should be a finite number"),
+    ({"batch_size": 2048}, r"batch_size \(2048\) must be at most the rollout"),
+    ({"batch_size": 1}, "batch_size must be >= 2 with normalize_advantage"),
+    ({"gae_lambda": 1.5}, "'gae_lambda': input should be less than or equal to 1"),
 ])
 def test_ppo_settings_are_checked(bad, match):
     with pytest.raises(ValueError, match=match):

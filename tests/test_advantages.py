@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from rlfoundations.advantages import discounted_cumsum, gae, normalize
+from rlfoundations.advantages import discounted_cumsum, discounted_cumsum_reference, gae, normalize
 
 
 def lesson_returns(rewards, gamma):
@@ -108,11 +108,32 @@ def test_gae_truncation_bootstraps_but_stops_the_trace():
     assert adv[0, 0] == pytest.approx(1.0 + 0.9 * 5.0)
 
 
-def test_gae_rejects_lambda_out_of_range():
-    z = np.zeros((1, 1))
-    b = np.zeros((1, 1), dtype=bool)
-    with pytest.raises(ValueError, match="gae_lambda must be in"):
-        gae(z, z, z, b, b, 0.9, 1.5)
+@pytest.mark.parametrize("layout", ["episodic", "carried"])
+def test_discounted_cumsum_fast_path_matches_the_reference_loop(layout):
+    """The lfilter path (episodic layout: nothing after a column's first done) and the loop
+    (episodes carried across the batch) against discounted_cumsum_reference."""
+    rng = np.random.default_rng(0)
+    T, N = 40, 6
+    x = rng.normal(size=(T, N))
+    done = rng.random((T, N)) < 0.1
+    if layout == "episodic":
+        ends = rng.integers(1, T, size=N)
+        done = np.arange(T)[:, None] == ends[None, :] - 1
+        x = np.where(np.arange(T)[:, None] < ends[None, :], x, 0.0)
+    fast = discounted_cumsum(x, 0.9, done)
+    np.testing.assert_array_equal(fast, discounted_cumsum_reference(x, 0.9, done))
+    if layout == "carried":  # resets matter here: ignoring them gives another answer
+        assert not np.allclose(fast, discounted_cumsum_reference(x, 0.9))
+
+
+def test_gae_with_lambda_one_and_no_value_is_the_lessons_return():
+    rewards = np.array([[1.0], [2.0], [3.0], [0.0]])
+    term = np.array([[False], [False], [True], [False]])
+    zeros = np.zeros((4, 1))
+    adv, returns = gae(rewards, zeros, zeros, term, np.zeros_like(term), 0.5, 1.0)
+    G = [1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3.0]
+    np.testing.assert_allclose(adv[:3, 0], G)
+    np.testing.assert_allclose(returns[:3, 0], G)
 
 
 def test_normalize_matches_lesson_torch_formula():

@@ -70,8 +70,10 @@ def test_train_pendulum_uses_gaussian_policy(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--lr", "0"], "lr must be > 0"),
-    (["--gamma", "1.5"], r"gamma must be in [0, 1]"),
+    (["--lr", "0"], "setting 'lr': input should be greater than 0 (got 0.0)"),
+    (["--gamma", "1.5"], "setting 'gamma': input should be less than or equal to 1"),
+    (["--lr", "inf"], "setting 'lr': input should be a finite number"),
+    (["--episodes-per-update", "3", "--num-envs", "2"], "must be a positive multiple of num_envs"),
     (["--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
     (["--env", "Taxi-v4"], "observations must be a flat Box"),
     (["--policy", "gaussian"], "a gaussian policy does not fit the action space Discrete(2)"),

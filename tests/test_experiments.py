@@ -8,6 +8,7 @@ from rlfoundations.experiments import stats
 from rlfoundations.experiments.gradient_probe import gradient_stats, probe, weights
 from rlfoundations.experiments.sweep import grid, make_jobs, run_jobs
 from rlfoundations.experiments.variance import VarianceSettings, run
+from rlfoundations.settings import check
 
 
 def test_iqm_and_summary():
@@ -117,14 +118,14 @@ def test_variance_experiment_small(tmp_path):
 
 def test_variance_settings_errors():
     with pytest.raises(ValueError, match="seeds must be >= 2"):
-        VarianceSettings(seeds=1).validate()
+        check(VarianceSettings(seeds=1))
     with pytest.raises(ValueError, match=r"last \(600\) cannot exceed episodes \(500\)"):
-        VarianceSettings(last=600).validate()
+        check(VarianceSettings(last=600))
 
 
 def test_sweep_cli_checks_settings_before_running(tmp_path, capsys):
     code = main(["sweep", "reinforce", "--grid", "lr=0.001,-1", "--out", str(tmp_path)])
-    assert code == 2 and "lr must be > 0" in capsys.readouterr().err
+    assert code == 2 and "'lr': input should be greater than 0" in capsys.readouterr().err
     code = main(["sweep", "reinforce", "--grid", "lr", "--out", str(tmp_path)])
     assert code == 2 and "expected KEY=VALUE" in capsys.readouterr().err
 
@@ -166,4 +167,4 @@ def test_resume_refuses_a_folder_with_other_settings(tmp_path):
 
 def test_probe_episodes_checked_before_running():
     with pytest.raises(ValueError, match="probe_episodes must be 0"):
-        VarianceSettings(probe_episodes=1).validate()
+        check(VarianceSettings(probe_episodes=1))

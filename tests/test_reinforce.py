@@ -119,11 +119,13 @@ def test_cartpole_reaches_475_within_budget():
 
 
 @pytest.mark.parametrize("bad, match", [
-    ({"lr": 0.0}, "lr must be > 0"),
-    ({"lr": -1e-3}, "lr must be > 0"),
-    ({"gamma": 1.5}, r"gamma must be in \[0, 1\]"),
-    ({"gamma": -0.1}, r"gamma must be in \[0, 1\]"),
-    ({"episodes": 0}, "episodes must be >= 1"),
+    ({"lr": 0.0}, "'lr': input should be greater than 0"),
+    ({"lr": -1e-3}, "'lr': input should be greater than 0"),
+    ({"gamma": 1.5}, "'gamma': input should be less than or equal to 1"),
+    ({"gamma": -0.1}, "'gamma': input should be greater than or equal to 0"),
+    ({"episodes": 0}, "'episodes': input should be greater than or equal to 1"),
+    ({"seed": -1}, "'seed': input should be greater than or equal to 0"),
+    ({"seed": 10**20}, "'seed': input should be less than 2147483648"),
     ({"num_envs": 2, "episodes_per_update": 3}, "must be a positive multiple of num_envs"),
     ({"env": "NoSuchEnv-v0"}, "unknown environment 'NoSuchEnv-v0'"),
 ])
@@ -135,7 +137,7 @@ def test_bad_settings_are_named(bad, match):
 def test_unknown_setting_and_wrong_type():
     with pytest.raises(ValueError, match="unknown setting 'episods'"):
         train("reinforce", episods=3)
-    with pytest.raises(TypeError, match="setting 'episodes' must be"):
+    with pytest.raises(TypeError, match="setting 'episodes': input should be a valid integer"):
         train("reinforce", episodes="many")
     with pytest.raises(ValueError, match="unknown algorithm 'sarsa'"):
         train("sarsa")

@@ -17,40 +17,72 @@ next-step autoreset, see ``rlfoundations.rollout``).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
 from scipy.signal import lfilter
 
+if TYPE_CHECKING:  # torch only for the annotation: this module is shared with the tabular side
+    import torch
 
-def discounted_cumsum(x: np.ndarray, gamma: float) -> np.ndarray:
-    """y_t = sum_{k>=0} gamma^k x_{t+k} along axis 0, in one linear filter (no Python loop).
 
-    For a batch where each column holds one episode from t = 0 followed by zeros, this is
-    G_t = sum_k gamma^k r_{t+k} for every step of every episode at once.
+def discounted_cumsum(x: np.ndarray, discount: float,
+                      done: np.ndarray | None = None) -> np.ndarray:
+    """y_t = x_t + discount (1 - done_t) y_{t+1} along axis 0 (time), y_T = 0; shape kept.
+
+    The one discounted sum of the package: with x = r and discount = gamma it is the lesson's
+    return G_t = sum_{k>=0} gamma^k r_{t+k} within each episode (``done`` marks an
+    episode's last step, so the sum restarts there); with x = delta and discount =
+    gamma lambda it is GAE (:func:`gae`).
+
+    Fast path: when x is zero after the first done of every column (the episodic layout: each
+    column one episode from t = 0, then padding), the resets change nothing, and the sum is
+    one linear filter over all columns (``scipy.signal.lfilter``, no Python loop). Otherwise
+    the plain loop over t, :func:`discounted_cumsum_reference`. A test checks they agree.
     """
     x = np.asarray(x, dtype=np.float64)
-    return lfilter([1.0], [1.0, -float(gamma)], x[::-1], axis=0)[::-1]
+    if done is not None and x.size:
+        done = np.asarray(done, dtype=bool)
+        ended = np.logical_or.accumulate(done, axis=0)  # at or after the first done
+        after = np.zeros_like(ended)
+        after[1:] = ended[:-1]
+        if np.any(x[after]):
+            return discounted_cumsum_reference(x, discount, done)
+    return lfilter([1.0], [1.0, -float(discount)], x[::-1], axis=0)[::-1]
+
+
+def discounted_cumsum_reference(x: np.ndarray, discount: float,
+                                done: np.ndarray | None = None) -> np.ndarray:
+    """y_t = x_t + discount (1 - done_t) y_{t+1}, the loop exactly as written (reference)."""
+    x = np.asarray(x, dtype=np.float64)
+    carry = np.ones(x.shape) if done is None else 1.0 - np.asarray(done, dtype=np.float64)
+    y = np.zeros(x.shape, dtype=np.float64)
+    acc = np.zeros(x.shape[1:], dtype=np.float64)
+    for t in range(x.shape[0] - 1, -1, -1):
+        acc = x[t] + discount * carry[t] * acc
+        y[t] = acc
+    return y
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray,
         terminated: np.ndarray, truncated: np.ndarray, gamma: float,
-        gae_lambda: float) -> tuple[np.ndarray, np.ndarray]:
+        gae_lambda: float, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """GAE(gamma, lambda) advantages and the value targets A_t + V(s_t); all (T, N).
 
+        delta_t = r_t + gamma V(s_{t+1}) (1 - terminated_t) - V(s_t)
+        A_t     = delta_t + gamma lambda (1 - done_t) A_{t+1},   done = terminated | truncated
+
     ``values``: V(s_t); ``next_values``: V(s_{t+1}) (the final observation after a done
-    step). The last step of the batch, if not done, bootstraps with V(s_T).
+    step). The last step of the batch, if not done, bootstraps with V(s_T). ``valid``
+    (T, N): steps outside any episode (autoreset steps, padding) get delta = 0. With
+    lambda = 1 and V = 0 the advantage is the lesson's return G_t (REINFORCE).
     """
-    if not 0.0 <= gae_lambda <= 1.0:
-        raise ValueError(f"gae_lambda must be in [0, 1], got {gae_lambda}")
-    not_term = 1.0 - terminated.astype(np.float64)
-    not_done = 1.0 - (terminated | truncated).astype(np.float64)
+    not_term = 1.0 - np.asarray(terminated, dtype=np.float64)
+    done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
     deltas = rewards + gamma * next_values * not_term - values
-    advantages = np.zeros(rewards.shape, dtype=np.float64)
-    a = np.zeros(rewards.shape[1:], dtype=np.float64)
-    coef = gamma * gae_lambda
-    for t in range(rewards.shape[0] - 1, -1, -1):
-        a = deltas[t] + coef * not_done[t] * a
-        advantages[t] = a
+    if valid is not None:
+        deltas = np.where(valid, deltas, 0.0)
+    advantages = discounted_cumsum(deltas, gamma * gae_lambda, done)
     return advantages, advantages + values
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from rlfoundations.envs import make_env
-from rlfoundations.nn import NumpyActor, Policy
+from rlfoundations.nn import Policy, make_actor
 from rlfoundations.rollout import Collector
 from rlfoundations.runs import atomic_write
 
@@ -19,7 +19,7 @@ class Evaluator:
 
     def __init__(self, policy: Policy, env_id: str, episodes: int = 20, seed: int = 10_000):
         self.envs = make_env(env_id, episodes)
-        actor = NumpyActor(policy, np.random.default_rng(seed), self.envs.single_action_space)
+        actor = make_actor(policy, np.random.default_rng(seed), self.envs.single_action_space)
         self.collector = Collector(self.envs, actor, seed)
 
     def __call__(self) -> np.ndarray:
@@ -42,7 +42,7 @@ def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
     # prints an error on a headless machine
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     env = gym.make(env_id, render_mode="rgb_array")
-    actor = NumpyActor(policy, np.random.default_rng(seed), env.action_space)
+    actor = make_actor(policy, np.random.default_rng(seed), env.action_space)
     obs, _ = env.reset(seed=seed)
     frames, total = [env.render()], 0.0
     for _ in range(max_frames):

@@ -6,11 +6,15 @@
   space, with a state-independent learnable ``log_std`` initialised at 0 (exercise 3).
 * ``ValueNetwork``: V_phi(s), the learned baseline / critic.
 
-Acting is done in numpy by ``NumpyActor`` on *views* of the torch parameters (no copy: the
-optimizer's in-place updates are seen at once). Why by hand: at batch size 1 a torch forward
-costs about 30 us and ``torch.distributions`` sampling about 330 us, against about 5 us for
-the same three matrix products in numpy; the gradient is still computed by torch, on the
-whole batch at once, from the very same parameters, so the algorithm is unchanged.
+Acting (``make_actor``): ``NumpyActor`` runs the policy's MLP in numpy on *views* of the
+torch parameters (no copy: the optimizer's in-place updates are seen at once). Why by hand:
+at batch size 1 a torch forward costs about 30 us and ``torch.distributions`` sampling about
+330 us, against about 5 us for the same three matrix products in numpy; the gradient is still
+computed by torch, on the whole batch at once, from the very same parameters. ``TorchActor``
+is the plain reference beside it: the policy's own torch forward, the same noise, the same
+sampling; ``make_actor`` falls back to it for any network ``NumpyActor`` does not implement
+(it checks the layers, it never skips one), and a test compares the two on every policy the
+project builds.
 """
 
 from __future__ import annotations
@@ -59,6 +63,11 @@ class CategoricalPolicy(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs)
 
+    @property
+    def network(self) -> nn.Sequential:
+        """The MLP from observations to logits."""
+        return self.net
+
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Categorical:
         return torch.distributions.Categorical(logits=self.net(obs), validate_args=False)
 
@@ -99,6 +108,11 @@ class GaussianPolicy(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.mean_net(obs)
+
+    @property
+    def network(self) -> nn.Sequential:
+        """The MLP from observations to the mean."""
+        return self.mean_net
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
         return torch.distributions.Normal(self.mean_net(obs), self.log_std.exp(),
@@ -169,28 +183,63 @@ def policy_for(settings, observation_space: gym.Space, action_space: gym.Space) 
                        get("policy", "auto"), get("log_std_init", 0.0))
 
 
-class NumpyActor:
-    """Samples actions from a policy in numpy, reading the torch parameters in place.
+def value_for(policy: Policy, obs_dim: int, hidden: Sequence[int], activation: str,
+              shared_trunk: bool) -> ValueNetwork:
+    """V_phi(s): its own MLP, or (``shared_trunk``) the policy's hidden layers plus one head.
 
-    ``act(obs)`` takes obs (N, obs_dim) and returns (actions to store, actions for the env):
-    Categorical -> (N,) int64 twice; Gaussian -> the unclipped sample (N, act_dim) and its
-    clip to the Box bounds. ``deterministic`` gives argmax / the Gaussian mean.
+    Sharing saves a forward pass but couples the two losses through the trunk (vf_coef
+    weighs them); separate networks are the default, as in Stable-Baselines3's MLP policies.
     """
+    if not shared_trunk:
+        return ValueNetwork(obs_dim, hidden, activation)
+    body = policy.network
+    last = body[-1]
+    assert isinstance(last, nn.Linear)
+    value = ValueNetwork(obs_dim, (1,), activation)
+    value.net = nn.Sequential(*list(body)[:-1], nn.Linear(last.in_features, 1))
+    return value
+
+
+def orthogonal_init(policy: Policy, value: ValueNetwork | None = None) -> None:
+    """Orthogonal weights, zero biases: gain sqrt(2) for hidden layers, 0.01 for the policy's
+    output layer (near-uniform logits, a mean near 0), 1 for the value head (Saxe et al.
+    2014; the initialization of Stable-Baselines3's ``ortho_init`` and CleanRL)."""
+
+    def init(net: nn.Sequential, head_gain: float, skip: set[int]) -> None:
+        linears = [m for m in net if isinstance(m, nn.Linear)]
+        for i, layer in enumerate(linears):
+            if id(layer) in skip:  # a shared trunk is initialised once, with the policy
+                continue
+            nn.init.orthogonal_(layer.weight, head_gain if i == len(linears) - 1
+                                else math.sqrt(2.0))
+            nn.init.zeros_(layer.bias)
+
+    init(policy.network, 0.01, set())
+    if value is not None:
+        init(value.net, 1.0, {id(m) for m in policy.network})
+
+
+class UnsupportedPolicy(TypeError):
+    """NumpyActor does not implement this network (``make_actor`` then uses TorchActor)."""
+
+
+class Actor:
+    """Samples actions from a policy: ``act(obs)`` takes obs (N, obs_dim) and returns
+    (actions to store, actions for the env). Categorical -> (N,) int64 twice; Gaussian ->
+    the unclipped sample (N, act_dim) and its clip to the Box bounds. ``deterministic``
+    gives argmax / the Gaussian mean. Subclasses provide ``forward`` (logits or mean)."""
 
     NOISE_BLOCK = 1024
 
     def __init__(self, policy: Policy, rng: np.random.Generator,
                  action_space: gym.Space | None = None):
-        net = policy.net if policy.discrete else policy.mean_net
-        # .numpy() on a CPU tensor shares its memory: these are views, never stale.
-        self.layers = [(m.weight.detach().numpy().T, m.bias.detach().numpy())
-                       for m in net if isinstance(m, nn.Linear)]
-        self.relu = policy.activation == "relu"
         self.discrete = policy.discrete
         self.rng = rng
         self._block: np.ndarray | None = None
         self._k = 0
         if not self.discrete:
+            assert isinstance(policy, GaussianPolicy)
+            # .numpy() on a CPU tensor shares its memory: a view, never stale
             self.log_std = policy.log_std.detach().numpy()
             low = getattr(action_space, "low", None)
             high = getattr(action_space, "high", None)
@@ -199,13 +248,7 @@ class NumpyActor:
 
     def forward(self, obs: np.ndarray) -> np.ndarray:
         """The logits (Categorical) or the mean (Gaussian): (N, n_out)."""
-        h = obs
-        last = len(self.layers) - 1
-        for i, (w, b) in enumerate(self.layers):
-            h = h @ w + b
-            if i < last:
-                h = np.maximum(h, 0.0, out=h) if self.relu else np.tanh(h, out=h)
-        return h
+        raise NotImplementedError
 
     def _noise(self, shape: tuple[int, ...]) -> np.ndarray:
         """Standard Gumbel (discrete) or normal (Gaussian) noise of ``shape``, drawn from
@@ -217,7 +260,7 @@ class NumpyActor:
         self._k += 1
         return self._block[self._k - 1]
 
-    def act(self, obs: np.ndarray, deterministic: bool = False):
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         out = self.forward(obs)
         if self.discrete:
             # Gumbel-max: argmax_a (logits_a + g_a), g ~ Gumbel(0, 1), is a sample of
@@ -227,3 +270,62 @@ class NumpyActor:
         a = out if deterministic else out + np.exp(self.log_std) * self._noise(out.shape)
         env_a = a if self.low is None else np.clip(a, self.low, self.high)
         return a, env_a
+
+
+class TorchActor(Actor):
+    """The reference actor: the policy's own torch forward (any network), then the same
+    noise and sampling as NumpyActor."""
+
+    def __init__(self, policy: Policy, rng: np.random.Generator,
+                 action_space: gym.Space | None = None):
+        super().__init__(policy, rng, action_space)
+        self.policy = policy
+
+    def forward(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.policy(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+
+
+class NumpyActor(Actor):
+    """The fast actor: the policy's MLP (Linear, then activation and Linear alternately, the
+    networks ``mlp`` builds) as numpy matrix products on views of the torch parameters.
+    Any other network raises UnsupportedPolicy: nothing is skipped silently."""
+
+    def __init__(self, policy: Policy, rng: np.random.Generator,
+                 action_space: gym.Space | None = None):
+        if type(policy) not in (CategoricalPolicy, GaussianPolicy):
+            raise UnsupportedPolicy(f"NumpyActor implements CategoricalPolicy and "
+                                    f"GaussianPolicy, not {type(policy).__name__}")
+        act_type = ACTIVATIONS.get(policy.activation)
+        modules = list(policy.network)
+        for i, m in enumerate(modules):
+            want = nn.Linear if i % 2 == 0 else act_type
+            if type(m) is not want:
+                raise UnsupportedPolicy(
+                    f"NumpyActor cannot run layer {i} ({type(m).__name__}) of the policy; it "
+                    f"implements Linear layers with {policy.activation} between them")
+        if len(modules) % 2 == 0:
+            raise UnsupportedPolicy("NumpyActor: the policy network must end with a Linear")
+        super().__init__(policy, rng, action_space)
+        # .numpy() on a CPU tensor shares its memory: these are views, never stale.
+        self.layers = [(m.weight.detach().numpy().T, m.bias.detach().numpy())
+                       for m in modules[::2]]
+        self.relu = policy.activation == "relu"
+
+    def forward(self, obs: np.ndarray) -> np.ndarray:
+        h = obs
+        last = len(self.layers) - 1
+        for i, (w, b) in enumerate(self.layers):
+            h = h @ w + b
+            if i < last:
+                h = np.maximum(h, 0.0, out=h) if self.relu else np.tanh(h, out=h)
+        return h
+
+
+def make_actor(policy: Policy, rng: np.random.Generator,
+               action_space: gym.Space | None = None) -> Actor:
+    """NumpyActor where it implements the policy's network, else TorchActor."""
+    try:
+        return NumpyActor(policy, rng, action_space)
+    except UnsupportedPolicy:
+        return TorchActor(policy, rng, action_space)

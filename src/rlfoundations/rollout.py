@@ -29,7 +29,7 @@ class Batch:
     ========== =============== ==========================================================
     obs        (T+1, N, obs)   obs[t] is s_t, seen before step t; obs[T] follows the last
     actions    (T, N[, act])   a_t as sampled (int64; or float32, unclipped for a Gaussian)
-    rewards    (T, N)          r_t
+    rewards    (T, N)          r_t (float64, as the env returns it)
     terminated (T, N)          the episode ended in a terminal state at step t
     truncated  (T, N)          the episode was cut (time limit) at step t
     valid      (T, N)          False for autoreset steps and steps after an episode
@@ -86,7 +86,7 @@ class Collector:
         n = self.n
         return (np.empty((T + 1, *obs.shape), np.float32),
                 np.empty((T, *action.shape), action.dtype),
-                np.zeros((T, n), np.float32), np.zeros((T, n), bool),
+                np.zeros((T, n), np.float64), np.zeros((T, n), bool),
                 np.zeros((T, n), bool), np.zeros((T, n), bool))
 
     def episodes(self, deterministic: bool = False) -> Batch:
@@ -120,20 +120,21 @@ class Collector:
         obs_b[t] = obs
         self._obs = None  # the envs are mid-autoreset: the next collection resets them
         valid = valid_b[:t]
-        rewards = np.where(valid, rew_b[:t], 0.0).astype(np.float64)
+        rewards = np.where(valid, rew_b[:t], 0.0)
         # Episode i ends at its last valid step; order the episodes by when they ended.
         lengths = valid.sum(0)
         order = np.argsort(lengths, kind="stable")
         steps_so_far = np.cumsum(valid.sum(1))
         return Batch(obs_b[: t + 1], act_b[:t], rew_b[:t], term_b[:t], trunc_b[:t], valid,
-                     [float(rewards[:, i].sum()) for i in order],
+                     [episode_return(rewards[:, i]) for i in order],
                      [int(lengths[i]) for i in order],
                      [int(steps_so_far[lengths[i] - 1]) for i in order])
 
     def _one_episode(self, deterministic: bool) -> Batch:
         """``episodes()`` for one env, stepping the Gymnasium env itself: at one env the
         batch bookkeeping (masks, per-step array ops) costs more than a CartPole step, and
-        this is the lesson's setting. Same result, same random numbers."""
+        this is the lesson's setting. Same batch, same random numbers, same returns
+        (tests/test_rollout.py compares the two)."""
         env = self.envs.envs[0]
         obs, _ = env.reset(seed=self.seed)
         self.seed, self._obs = None, None
@@ -156,10 +157,9 @@ class Collector:
         term_b = np.zeros((t, 1), bool)
         trunc_b = np.zeros((t, 1), bool)
         term_b[-1], trunc_b[-1] = terminated, truncated
-        rew = np.asarray(rewards, np.float32)[:, None]
+        rew = np.asarray(rewards, np.float64)[:, None]
         return Batch(obs_b[: t + 1], np.asarray(actions)[:, None], rew, term_b, trunc_b,
-                     np.ones((t, 1), bool), [float(np.sum(rewards, dtype=np.float64))], [t],
-                     [t])
+                     np.ones((t, 1), bool), [episode_return(rew[:, 0])], [t], [t])
 
     def steps(self, T: int) -> Batch:
         """``T`` steps of each env (T * N transitions, autoreset steps marked invalid)."""
@@ -191,6 +191,12 @@ class Collector:
         obs_b[T] = obs
         self._obs = obs
         return Batch(obs_b, act_b, rew_b, term_b, trunc_b, valid_b, returns, lengths, ends)
+
+
+def episode_return(rewards: np.ndarray) -> float:
+    """sum_t r_t of one episode's rewards (T,), in float64, always in the same order (numpy's
+    pairwise sum of a contiguous copy), so every collection path logs the same number."""
+    return float(np.add.reduce(np.ascontiguousarray(rewards, dtype=np.float64)))
 
 
 def concat_envs(batches: list[Batch]) -> Batch:

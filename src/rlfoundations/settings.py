@@ -1,57 +1,106 @@
-"""Training settings shared by every algorithm, and per-environment presets.
+"""Settings of every algorithm, checked in one way, and per-environment presets.
 
-Each algorithm has a settings dataclass deriving from ``TrainSettings``; the CLI builds
-its options from the fields and their docstrings (tyro), the Python API takes them as
-keyword arguments. Presets (``rlfoundations/presets/<algo>.json``, in the spirit of RL
-Zoo's yaml) hold per-environment values, used by default; a user's preset file is checked
-field by field.
+Torch-free on purpose: the CLI builds ``rlf train ALGO`` from these classes (tyro turns each
+field and its docstring into an option and its ``--help``), and ``rlf mdp ...`` never pays
+for importing torch.
+
+    TrainSettings                 what every on-policy algorithm has: env, seed, policy, critic,
+                                  optimizer, clipping, annealing, evaluation, run directory
+    ReinforceSettings             budget in episodes, whole episodes per update
+    ActorCriticSettings           budget in env steps, rollouts of n_steps x num_envs
+      A2CSettings, PPOSettings
+
+Validation. Each field's type carries its range (``Positive``, ``Unit``, ``Count``, ...:
+``annotated_types`` constraints); pydantic's ``TypeAdapter`` checks a dict of values against
+the dataclass in strict JSON mode (exact types, finite floats, ranges) and :func:`check`
+turns its first error into one line that names the setting. Rules that tie two settings
+together live in each class's ``cross_check``. Why pydantic and not a hand-written checker:
+it already knows every type tyro parses (unions, literals, variadic tuples) and its strict
+mode refuses what a typo produces (a string for a number, ``true`` for a count).
+
+Presets (``rlfoundations/presets/<algo>.json``, in the spirit of the RL Zoo's yaml) hold
+per-environment values, used by default; a user's preset file is checked the same way.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import types
-import typing
 from dataclasses import dataclass
+from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
+
+from annotated_types import Ge, Gt, Interval, Lt, MinLen
+from pydantic import AllowInfNan
+
+# Range-carrying types: the one place a setting's valid values are written down.
+Finite = Annotated[float, AllowInfNan(False)]
+Positive = Annotated[float, Gt(0), AllowInfNan(False)]
+NonNegative = Annotated[float, Ge(0), AllowInfNan(False)]
+Unit = Annotated[float, Interval(ge=0, le=1)]  # gamma, lambda: [0, 1]
+Count = Annotated[int, Ge(1)]
+NonNegativeInt = Annotated[int, Ge(0)]
+Seed = Annotated[int, Ge(0), Lt(2**31)]  # evaluation envs use seed + 10000
+Layers = Annotated[tuple[Count, ...], MinLen(1)]
 
 # Targets for envs whose Gymnasium spec has no reward_threshold.
 DEFAULT_TARGETS = {"Pendulum-v1": -200.0}
+
+S = TypeVar("S")
 
 
 @dataclass
 class TrainSettings:
     """Settings every algorithm has."""
 
+    algo: ClassVar[str] = ""
+    budget_unit: ClassVar[Literal["episodes", "env_steps"]] = "env_steps"
+
     env: str = "CartPole-v1"
     """Gymnasium environment id."""
     preset: str | None = None
     """Preset: an env id of the built-in presets, a JSON file of settings, or 'none'
     (default: the built-in preset for --env, if there is one)."""
-    seed: int = 0
+    seed: Seed = 0
     """Seed of the networks, the action sampling and the envs (evaluation envs: seed + 10000)."""
-    num_envs: int = 1
+    num_envs: Count = 1
     """Environments stepped together as one batch."""
-    gamma: float = 0.99
+    gamma: Unit = 0.99
     """Discount factor, in [0, 1]."""
-    lr: float = 1e-3
+    lr: Positive = 1e-3
     """Adam learning rate (> 0)."""
+    anneal_lr: bool = False
+    """Decay the learning rates linearly to 0 over the budget."""
+    max_grad_norm: Positive | None = None
+    """Clip the gradient's global norm to this (None: no clipping)."""
     policy: Literal["auto", "categorical", "gaussian"] = "auto"
     """Policy family: auto picks Categorical for Discrete actions, Gaussian for Box."""
-    hidden: tuple[int, ...] | None = None
+    hidden: Layers | None = None
     """Hidden layer sizes of the policy (default: 64 64 for Discrete, 64 for Box)."""
     activation: Literal["relu", "tanh"] = "relu"
-    """Hidden-layer activation."""
-    log_std_init: float = 0.0
+    """Hidden-layer activation (policy and value networks)."""
+    log_std_init: Finite = 0.0
     """Initial log standard deviation of a Gaussian policy (exercise 3: 0)."""
-    eval_every: int = 4096
+    ortho_init: bool = False
+    """Orthogonal initialization (gains sqrt 2 hidden, 0.01 policy head, 1 value head; biases
+    0), as Stable-Baselines3 and CleanRL; off: PyTorch's default initialization."""
+    vf_hidden: Layers = (64, 64)
+    """Hidden sizes of the value network (the critic, or REINFORCE's value baseline)."""
+    vf_lr: Positive | None = None
+    """Learning rate of the value network (None: lr)."""
+    vf_coef: NonNegative = 0.5
+    """Weight of the value loss (mean squared error to the returns)."""
+    ent_coef: NonNegative = 0.0
+    """Weight of the entropy bonus."""
+    reward_scale: Positive = 1.0
+    """Multiply rewards by this for learning (values, advantages); logged returns stay raw."""
+    eval_every: NonNegativeInt = 4096
     """Evaluate every this many env steps (0: only at the end)."""
-    eval_episodes: int = 20
+    eval_episodes: Count = 20
     """Episodes per evaluation, deterministic policy, on separate seeded envs."""
-    target: float | None = None
+    target: Finite | None = None
     """Evaluation mean that counts as solved (default: the env's reward_threshold)."""
     stop_when_solved: bool = False
     """Stop as soon as an evaluation reaches the target."""
@@ -63,71 +112,184 @@ class TrainSettings:
     """Write the run directory (config, progress, model, plot)."""
     quiet: bool = False
     """No progress bar."""
-    torch_threads: int = 1
+    torch_threads: Count = 1
     """torch intra-op threads (one is fastest for these small networks)."""
 
-    def validate(self) -> None:
-        """Raise ValueError naming the first setting out of range."""
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
-        require(self, "> 0", "lr")
-        require(self, ">= 1", "num_envs", "eval_episodes", "torch_threads")
-        require(self, ">= 0", "eval_every")
-        if self.hidden is not None and (not self.hidden or any(h < 1 for h in self.hidden)):
-            raise ValueError(f"hidden must be one or more positive layer sizes, "
-                             f"got {list(self.hidden)}")
+    @property
+    def budget(self) -> int:
+        """The budget, in ``budget_unit``."""
+        raise NotImplementedError
+
+    def cross_check(self) -> None:
+        """Rules that tie settings together (ranges of single settings are in their types)."""
 
 
-def require(obj, rule: str, *names: str) -> None:
-    """Check that each named setting of ``obj`` satisfies ``rule`` ("> 0", ">= 0" or ">= 1");
-    None counts as unset and passes. Raises ValueError naming the first that does not."""
-    tests = {"> 0": lambda v: v > 0, ">= 0": lambda v: v >= 0, ">= 1": lambda v: v >= 1}
-    for name in names:
-        value = getattr(obj, name)
-        if value is not None and not tests[rule](value):
-            raise ValueError(f"{name} must be {rule}, got {value}")
+@dataclass
+class ReinforceSettings(TrainSettings):
+    """REINFORCE (lesson 71.5); defaults are the lesson's."""
+
+    algo: ClassVar[str] = "reinforce"
+    budget_unit: ClassVar[Literal["episodes", "env_steps"]] = "episodes"
+
+    episodes: Count = 1000
+    """Training episodes (the budget; rounded up to a multiple of episodes_per_update)."""
+    episodes_per_update: Count = 1
+    """Episodes in each gradient step (a multiple of num_envs)."""
+    normalize_returns: bool = True
+    """Normalize the returns of each update: (G - mean) / (std + 1e-8) (with a baseline,
+    of G - b)."""
+    loss_reduction: Literal["sum", "mean"] = "sum"
+    """sum: sum over time, mean over episodes (the lesson's); mean: mean over all steps."""
+    baseline: Literal["none", "mean", "value"] = "none"
+    """Subtract nothing, the batch's mean return, or a learned V(s)."""
+    vf_lr: Positive | None = 1e-3
+    """Learning rate of the value baseline."""
+    vf_coef: NonNegative = 1.0
+    """Weight of the value baseline's loss."""
+
+    @property
+    def budget(self) -> int:
+        return self.episodes
+
+    def cross_check(self) -> None:
+        if self.episodes_per_update % self.num_envs:
+            raise ValueError(
+                f"episodes_per_update ({self.episodes_per_update}) must be a positive "
+                f"multiple of num_envs ({self.num_envs})")
 
 
-def _type_ok(value, tp) -> bool:
-    """Whether a JSON value fits a dataclass field's type (ints are floats too)."""
-    origin = typing.get_origin(tp)
-    if tp is typing.Any:
-        return True
-    if origin in (typing.Union, types.UnionType):
-        return any(_type_ok(value, t) for t in typing.get_args(tp))
-    if origin is Literal:
-        return value in typing.get_args(tp)
-    if origin is tuple:
-        return isinstance(value, list | tuple) and all(
-            _type_ok(v, typing.get_args(tp)[0]) for v in value)
-    if tp is type(None):
-        return value is None
-    if tp is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if tp is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, tp)
+@dataclass
+class ActorCriticSettings(TrainSettings):
+    """Settings of the algorithms that learn from fixed-length rollouts with a critic."""
+
+    total_timesteps: Count = 100_000
+    """Env steps to train for (the budget)."""
+    n_steps: Count = 128
+    """Steps per env in each rollout (a batch holds n_steps x num_envs transitions)."""
+    gae_lambda: Unit = 0.95
+    """GAE lambda: 1 is Monte Carlo minus V(s), 0 is the TD(0) residual."""
+    max_grad_norm: Positive | None = 0.5
+    normalize_advantage: bool = True
+    """Normalize advantages, (A - mean) / (std + 1e-8): per minibatch in PPO, per batch in
+    A2C."""
+    shared_trunk: bool = False
+    """Value head on the policy's hidden layers instead of its own network."""
+
+    @property
+    def budget(self) -> int:
+        return self.total_timesteps
 
 
-def check_overrides(cls: type, values: dict, where: str) -> dict:
-    """Check keys and types of ``values`` against the dataclass ``cls``; tuples from lists."""
-    hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls)}
-    out = {}
-    for key, value in values.items():
-        name = key.replace("-", "_")
-        if name not in fields:
-            raise ValueError(f"{where}: unknown setting {key!r} for {cls.__name__}; "
-                             f"valid: {', '.join(sorted(fields))}")
-        if not _type_ok(value, hints[name]):
-            tp = hints[name]
-            tp_name = tp.__name__ if isinstance(tp, type) else str(tp).replace("typing.", "")
-            raise TypeError(f"{where}: setting {key!r} must be {tp_name}, "
-                            f"got {value!r} ({type(value).__name__})")
-        out[name] = tuple(value) if isinstance(value, list) else value
-    return out
+@dataclass
+class A2CSettings(ActorCriticSettings):
+    """A2C; defaults follow Stable-Baselines3's A2C (with Adam)."""
+
+    algo: ClassVar[str] = "a2c"
+
+    num_envs: Count = 8
+    n_steps: Count = 5
+    lr: Positive = 7e-4
+    gae_lambda: Unit = 1.0
+    normalize_advantage: bool = False
 
 
+@dataclass
+class PPOSettings(ActorCriticSettings):
+    """PPO; per-environment presets (rlfoundations/presets/ppo.json) are used by default."""
+
+    algo: ClassVar[str] = "ppo"
+
+    num_envs: Count = 8
+    batch_size: Count = 256
+    """Minibatch size (at most n_steps x num_envs)."""
+    n_epochs: Count = 10
+    """Passes over each rollout."""
+    clip_range: Positive = 0.2
+    """eps of the clipped ratio."""
+    anneal_clip: bool = False
+    """Decay clip_range linearly to 0 over total_timesteps."""
+    clip_range_vf: Positive | None = None
+    """Clip V around V_old by this much in the value loss (None: no clipping)."""
+    target_kl: Positive | None = None
+    """Stop the epochs early when the approximate KL exceeds 1.5 x this (None: never)."""
+
+    def cross_check(self) -> None:
+        rollout = self.n_steps * self.num_envs
+        if self.batch_size > rollout:
+            raise ValueError(f"batch_size ({self.batch_size}) must be at most the rollout, "
+                             f"n_steps x num_envs = {rollout}")
+        if self.batch_size < 2 and self.normalize_advantage:
+            raise ValueError("batch_size must be >= 2 with normalize_advantage (one normalized "
+                             "advantage is always 0, so nothing would be learned)")
+
+
+ALGORITHM_SETTINGS: dict[str, type[TrainSettings]] = {
+    cls.algo: cls for cls in (ReinforceSettings, A2CSettings, PPOSettings)}
+
+
+def settings_class(algo: str) -> type[TrainSettings]:
+    if algo not in ALGORITHM_SETTINGS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose one of "
+                         f"{', '.join(ALGORITHM_SETTINGS)}")
+    return ALGORITHM_SETTINGS[algo]
+
+
+# ------------------------------------------------------------------ validation
+@cache
+def _adapter(cls: type):
+    from pydantic import TypeAdapter
+
+    return TypeAdapter(cls)
+
+
+def validate(cls: type[S], values: dict[str, Any], where: str = "settings",
+             cross: bool = True) -> S:
+    """An instance of the dataclass ``cls`` from ``values``, every field checked.
+
+    Unknown keys, wrong types (strictly: no "0.1" for a float, no true for an int) and
+    values out of range raise ValueError or TypeError, one line naming the setting.
+    ``cross``: also run the class's ``cross_check`` (off for partial values: a preset or
+    overrides whose partners come later).
+    """
+    fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    values = {k.replace("-", "_"): v for k, v in values.items()}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise ValueError(f"{where}: unknown setting {unknown[0]!r} for {cls.__name__}; "
+                         f"valid: {', '.join(sorted(fields))}")
+    from pydantic import ValidationError
+
+    try:
+        text = json.dumps(values)  # NaN and inf pass as NaN/Infinity, which pydantic refuses
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{where}: {exc}") from None
+    try:
+        obj = _adapter(cls).validate_json(text, strict=True)
+    except ValidationError as exc:
+        raise _one_line(exc, where) from None
+    if cross and hasattr(obj, "cross_check"):
+        obj.cross_check()
+    return obj
+
+
+def _one_line(exc, where: str) -> Exception:
+    """pydantic's first error as ``where: setting NAME: what (got VALUE)``."""
+    err = exc.errors()[0]
+    name = ".".join(str(p) for p in err["loc"]) or "?"
+    msg = err["msg"][:1].lower() + err["msg"][1:]
+    message = f"{where}: setting {name!r}: {msg} (got {err.get('input')!r})"
+    wrong_type = err["type"].endswith("_type") or err["type"] == "none_required"
+    return (TypeError if wrong_type else ValueError)(message)
+
+
+def check(obj: S, where: str = "settings") -> S:
+    """Validate a settings object (e.g. one tyro or the Python API built): every field's
+    type and range, then ``cross_check``. Returns it unchanged, or raises one line."""
+    validate(type(obj), dataclasses.asdict(obj), where)  # type: ignore[call-overload]
+    return obj
+
+
+# --------------------------------------------------------------------- presets
 def builtin_presets(algo: str) -> dict[str, dict]:
     """The package's presets for ``algo``: {env id: {setting: value}}."""
     path = resources.files("rlfoundations") / "presets" / f"{algo}.json"
@@ -136,12 +298,13 @@ def builtin_presets(algo: str) -> dict[str, dict]:
     return json.loads(path.read_text())
 
 
-def load_preset(cls: type, algo: str, env: str, preset: str | None) -> dict:
-    """The preset values for (algo, env): ``preset`` None picks the package's for ``env``
-    (none if it has none), "none" picks none, a name picks a built-in env entry, and a
-    path reads a JSON object of settings."""
+def load_preset(cls: type[TrainSettings], env: str, preset: str | None) -> dict:
+    """The preset values for (cls.algo, env): ``preset`` None picks the package's for
+    ``env`` (none if it has none), "none" picks none, a name picks a built-in env entry, and
+    a path reads a JSON object of settings. Each value is checked against ``cls``."""
     if preset == "none":
         return {}
+    algo = cls.algo
     builtin = builtin_presets(algo)
     if preset is None:
         values, where = builtin.get(env, {}), f"built-in {algo} preset for {env}"
@@ -155,20 +318,21 @@ def load_preset(cls: type, algo: str, env: str, preset: str | None) -> dict:
                 f"({', '.join(sorted(builtin)) or 'none'})")
         try:
             values = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"preset file {path}: not valid JSON ({exc})") from None
         if not isinstance(values, dict):
             raise ValueError(f"preset file {path}: expected a JSON object of settings")
         where = f"preset file {path}"
-    return check_overrides(cls, values, where)
+    validate(cls, values, where, cross=False)  # names, types and ranges, before anything runs
+    return {k.replace("-", "_"): tuple(v) if isinstance(v, list) else v
+            for k, v in values.items() if k != "preset"}
 
 
-def make_settings(cls: type, algo: str, **overrides):
+def make_settings(cls: type[TrainSettings], **overrides: Any) -> TrainSettings:
     """``cls`` filled from its defaults, then the preset for the env, then ``overrides``."""
-    overrides = check_overrides(cls, overrides, "settings") if overrides else {}
+    if overrides:
+        validate(cls, overrides, "settings", cross=False)
+    overrides = {k.replace("-", "_"): v for k, v in overrides.items()}
     env = overrides.get("env", cls.env)
-    preset_values = load_preset(cls, algo, env, overrides.get("preset"))
-    preset_values.pop("preset", None)
-    settings = cls(**{**preset_values, **overrides})
-    settings.validate()
-    return settings
+    preset_values = load_preset(cls, env, overrides.get("preset"))
+    return validate(cls, {**preset_values, **overrides}, "settings")

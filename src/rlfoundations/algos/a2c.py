@@ -12,39 +12,30 @@ Adam replaces the RMSprop of the paper and of Stable-Baselines3 (one optimizer f
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import ClassVar
 
 from rlfoundations.advantages import normalize
-from rlfoundations.algos.actor_critic import ActorCritic, ActorCriticSettings
-from rlfoundations.algos.common import flat
+from rlfoundations.algos.base import OnPolicyAlgorithm, flat
+from rlfoundations.rollout import Batch
+from rlfoundations.settings import A2CSettings
 
 
-@dataclass
-class A2CSettings(ActorCriticSettings):
-    """A2C; defaults follow Stable-Baselines3's A2C (with Adam)."""
-
-    num_envs: int = 8
-    n_steps: int = 5
-    lr: float = 7e-4
-    gae_lambda: float = 1.0
-    normalize_advantage: bool = False
-
-
-class A2C(ActorCritic):
+class A2C(OnPolicyAlgorithm[A2CSettings]):
+    name: ClassVar[str] = "a2c"
+    collection = "steps"
     metrics = ("loss", "pg_loss", "value_loss", "entropy", "grad_norm", "lr")
 
-    def update(self, batch) -> dict[str, float]:
-        advantages, returns, _ = self.advantages(batch)
+    def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
+        advantages, returns, _ = self.advantages(batch, self.s.gae_lambda)
         obs, actions, advantages, returns = flat(batch, advantages, returns)
         if self.s.normalize_advantage:
             advantages = normalize(advantages)
         log_prob, entropy = self.policy.log_prob_entropy(obs, actions)
         pg_loss = -(log_prob * advantages).mean()
+        assert self.value is not None
         value_loss = (self.value(obs) - returns).pow(2).mean()
         entropy = entropy.mean()
         loss = self.loss(pg_loss, value_loss, entropy)
-        lr = self.set_lr()
         norm = self.step(loss)
-        self.env_steps += batch.num_steps
         return {"loss": loss.item(), "pg_loss": pg_loss.item(), "value_loss": value_loss.item(),
-                "entropy": entropy.item(), "grad_norm": norm, "lr": lr}
+                "entropy": entropy.item(), "grad_norm": norm}

@@ -16,14 +16,14 @@ before the squared error (not the max of clipped and unclipped errors, as in bas
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
 from rlfoundations.advantages import normalize
-from rlfoundations.algos.actor_critic import ActorCritic, ActorCriticSettings
-from rlfoundations.algos.common import flat
-from rlfoundations.settings import require
+from rlfoundations.algos.base import OnPolicyAlgorithm, flat
+from rlfoundations.rollout import Batch
+from rlfoundations.settings import PPOSettings
 
 
 def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor,
@@ -34,43 +34,20 @@ def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor,
     return -torch.min(unclipped, clipped).mean()
 
 
-@dataclass
-class PPOSettings(ActorCriticSettings):
-    """PPO; per-environment presets (rlfoundations/presets/ppo.json) are used by default."""
-
-    num_envs: int = 8
-    n_steps: int = 128
-    batch_size: int = 256
-    """Minibatch size."""
-    n_epochs: int = 10
-    """Passes over each rollout."""
-    clip_range: float = 0.2
-    """eps of the clipped ratio."""
-    anneal_clip: bool = False
-    """Decay clip_range linearly to 0 over total_timesteps."""
-    clip_range_vf: float | None = None
-    """Clip V around V_old by this much in the value loss (None: no clipping)."""
-    target_kl: float | None = None
-    """Stop the epochs early when the approximate KL exceeds 1.5 x this (None: never)."""
-
-    def validate(self) -> None:
-        super().validate()
-        require(self, ">= 1", "batch_size", "n_epochs")
-        require(self, "> 0", "clip_range", "clip_range_vf", "target_kl")
-
-
-class PPO(ActorCritic):
+class PPO(OnPolicyAlgorithm[PPOSettings]):
+    name: ClassVar[str] = "ppo"
+    collection = "steps"
     metrics = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
                "grad_norm", "lr", "clip_range", "epochs_run")
 
-    def update(self, batch) -> dict[str, float]:
+    def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
         s = self.s
-        advantages, returns, values = self.advantages(batch)
+        assert self.value is not None
+        advantages, returns, values = self.advantages(batch, s.gae_lambda)
         obs, actions, advantages, returns, old_values = flat(batch, advantages, returns, values)
         with torch.no_grad():
             old_log_prob, _ = self.policy.log_prob_entropy(obs, actions)
-        lr = self.set_lr()
-        clip = s.clip_range * (self.budget_left() if s.anneal_clip else 1.0)
+        clip = s.clip_range * (budget_left if s.anneal_clip else 1.0)
         m = len(obs)
         names = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
         sums = torch.zeros(len(names))
@@ -107,8 +84,7 @@ class PPO(ActorCritic):
             else:
                 continue
             break  # the target KL was exceeded: no more epochs
-        self.env_steps += batch.num_steps
         means = (sums / max(steps, 1)).tolist()
         return dict(zip(names, means, strict=True)) | {
-            "grad_norm": norms / max(steps, 1), "lr": lr, "clip_range": clip,
+            "grad_norm": norms / max(steps, 1), "clip_range": clip,
             "epochs_run": steps / max(1, -(-m // s.batch_size))}

@@ -4,37 +4,37 @@ A small dispatcher picks the command from the first words of argv; each command 
 its own options with tyro from a typed settings dataclass, whose field docstrings are
 its ``--help``. Bad input (ValueError, TypeError, FileNotFoundError) becomes one line on
 stderr and exit code 2, with no traceback (set RLF_DEBUG=1 to see it).
+
+The command modules import nothing heavy at module level (torch, gymnasium and matplotlib
+are imported inside the functions that need them), so ``rlf mdp ...`` and ``rlf --help``
+never load torch (tests/test_mdp_cli.py checks it).
 """
 
 from __future__ import annotations
 
-import importlib
 import os
 import sys
 from collections.abc import Callable, Sequence
 
-# command words -> ("module:function", one-line help). Each function takes (argv, prog)
-# and returns an exit code. Modules are imported lazily so `rlf mdp ...` never pays for torch.
-COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
-    ("mdp", "list"): ("rlfoundations.cli.mdp:list_main", "list the built-in tabular MDPs"),
-    ("mdp", "solve"): (
-        "rlfoundations.cli.mdp:solve_main",
-        "solve or evaluate a tabular MDP (built-in name or JSON file)",
-    ),
-    ("train", "reinforce"): ("rlfoundations.cli.train:reinforce_main", "train REINFORCE"),
-    ("train", "a2c"): ("rlfoundations.cli.train:a2c_main", "train advantage actor-critic"),
-    ("train", "ppo"): ("rlfoundations.cli.train:ppo_main", "train PPO"),
-    ("eval",): ("rlfoundations.cli.evaluate:main", "evaluate a saved run (and record a GIF)"),
-    ("plot",): ("rlfoundations.cli.plot:main", "overlay the learning curves of runs"),
-    ("demo",): ("rlfoundations.cli.demo:main", "the main job: train CartPole until solved"),
+from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, train
+
+Command = Callable[[list[str], str], int]
+
+# command words -> (function(argv, prog) -> exit code, one-line help)
+COMMANDS: dict[tuple[str, ...], tuple[Command, str]] = {
+    ("mdp", "list"): (mdp.list_main, "list the built-in tabular MDPs"),
+    ("mdp", "solve"): (mdp.solve_main,
+                       "solve or evaluate a tabular MDP (built-in name or JSON file)"),
+    ("train",): (train.main, "train an on-policy algorithm: rlf train reinforce|a2c|ppo"),
+    ("eval",): (evaluate.main, "evaluate a saved run (and record a GIF)"),
+    ("plot",): (plot.main, "overlay the learning curves of runs"),
+    ("demo",): (demo.main, "the main job: train CartPole until solved"),
     ("experiment", "variance"): (
-        "rlfoundations.cli.experiment:variance_main",
+        experiment.variance_main,
         "exercise 2: REINFORCE with and without return normalization, many seeds"),
     ("experiment", "gradient-variance"): (
-        "rlfoundations.cli.experiment:gradient_main",
-        "measure the variance of policy-gradient estimators"),
-    ("sweep",): ("rlfoundations.cli.experiment:sweep_main",
-                 "a grid of settings x seeds, local or on Ray"),
+        experiment.gradient_main, "measure the variance of policy-gradient estimators"),
+    ("sweep",): (experiment.sweep_main, "a grid of settings x seeds, local or on Ray"),
 }
 
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError)
@@ -48,11 +48,6 @@ def _usage(prefix: tuple[str, ...] = ()) -> str:
     return "\n".join(lines)
 
 
-def _resolve(target: str) -> Callable[[list[str], str], int]:
-    module, func = target.split(":")
-    return getattr(importlib.import_module(module), func)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help"):
@@ -61,7 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for n in (2, 1):
         words = tuple(args[:n])
         if words in COMMANDS:
-            func = _resolve(COMMANDS[words][0])
+            func = COMMANDS[words][0]
             try:
                 return int(func(args[n:], "rlf " + " ".join(words)) or 0)
             except USER_ERRORS as exc:

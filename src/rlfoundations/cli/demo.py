@@ -19,7 +19,7 @@ def main(argv: list[str], prog: str) -> int:
                   "until a 20-episode deterministic evaluation reaches 475")
     settings = settings_for("reinforce", env="CartPole-v1", seed=0, episodes=3000,
                             eval_every=2000, stop_when_solved=True)
-    trainer = Trainer("reinforce", settings)
+    trainer = Trainer(settings)
     summary = trainer.run()
     print(json.dumps(summary))
     run = trainer.run_dir

@@ -8,6 +8,8 @@ from typing import Annotated
 
 import tyro
 
+from rlfoundations.settings import Count, Seed, check
+
 
 @dataclass
 class EvalSettings:
@@ -15,9 +17,9 @@ class EvalSettings:
 
     run_dir: Annotated[str, tyro.conf.Positional]
     """The run directory written by `rlf train`."""
-    episodes: int = 20
+    episodes: Count = 20
     """Evaluation episodes."""
-    seed: int = 12345
+    seed: Seed = 12345
     """Seed of the evaluation envs."""
     gif: str | None = None
     """Also record one episode as an animated GIF at this path."""
@@ -27,10 +29,8 @@ class EvalSettings:
 
 def main(argv: list[str], prog: str) -> int:
     from rlfoundations.evaluate import Evaluator, load_policy, record_gif
-    from rlfoundations.settings import require
 
-    s = tyro.cli(EvalSettings, args=argv, prog=prog)
-    require(s, ">= 1", "episodes")
+    s = check(tyro.cli(EvalSettings, args=argv, prog=prog))
     policy, config = load_policy(s.run_dir)
     evaluator = Evaluator(policy, config["env"], s.episodes, s.seed)
     returns = evaluator()

@@ -8,11 +8,12 @@ from typing import Annotated, Literal
 
 import numpy as np
 import tyro
+from annotated_types import Ge
 from rich.console import Console
 from rich.table import Table
 
 from rlfoundations.runs import clean_json
-from rlfoundations.settings import require
+from rlfoundations.settings import Count, NonNegative, Seed, Unit, check
 
 
 def _fmt_summary(d: dict) -> str:
@@ -22,8 +23,7 @@ def _fmt_summary(d: dict) -> str:
 def variance_main(argv: list[str], prog: str) -> int:
     from rlfoundations.experiments.variance import VarianceSettings, run
 
-    s = tyro.cli(VarianceSettings, args=argv, prog=prog)
-    s.validate()
+    s = check(tyro.cli(VarianceSettings, args=argv, prog=prog))
     result = run(s)
     console = Console()
     table = Table(title=f"REINFORCE on {s.env}, {s.seeds} seeds x {s.episodes} episodes")
@@ -64,18 +64,18 @@ class ProbeSettings:
 
     env: str = "CartPole-v1"
     """Gymnasium environment id."""
-    episodes: int = 128
-    """Episodes sampled (one gradient per episode per estimator)."""
-    seed: int = 0
+    episodes: Annotated[int, Ge(2)] = 128
+    """Episodes sampled (one gradient per episode per estimator; >= 2 for a variance)."""
+    seed: Seed = 0
     """Seed of the fresh policy and of the episodes."""
-    gamma: float | None = None
+    gamma: Unit | None = None
     """Discount factor (default: 0.99, a run's own, or the MDP's own)."""
     run_dir: str | None = None
     """Probe this run's trained policy instead of a fresh one."""
     mdp: str | None = None
     """Probe a tabular MDP instead (built-in name or JSON file): a softmax policy, each
     estimator against the exact gradient."""
-    theta_scale: float = 0.0
+    theta_scale: NonNegative = 0.0
     """Tabular: logits theta ~ N(0, scale^2) (0: the uniform policy)."""
     json: bool = False
     """Print the numbers as one JSON object."""
@@ -85,7 +85,7 @@ def gradient_main(argv: list[str], prog: str) -> int:
     from rlfoundations.evaluate import load_policy
     from rlfoundations.experiments.gradient_probe import probe
 
-    s = tyro.cli(ProbeSettings, args=argv, prog=prog)
+    s = check(tyro.cli(ProbeSettings, args=argv, prog=prog))
     if s.mdp is not None:
         return _tabular_probe(s)
     policy, env, gamma = None, s.env, 0.99
@@ -104,8 +104,6 @@ def _tabular_probe(s: ProbeSettings) -> int:
     from rlfoundations.mdp.examples import load_mdp
     from rlfoundations.mdp.gradient import estimator_report
 
-    if s.episodes < 2:
-        raise ValueError(f"episodes must be >= 2, got {s.episodes}")
     mdp = load_mdp(s.mdp)
     if s.gamma is not None:
         mdp = mdp.with_gamma(s.gamma)
@@ -141,9 +139,9 @@ class SweepSettings:
     """An axis KEY=V1,V2,... (repeatable); values are JSON (true, 0.001, [64,64]) or text."""
     set: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """A fixed setting KEY=VALUE for every run (repeatable)."""
-    seeds: int = 3
+    seeds: Count = 3
     """Seeds per configuration (0 .. seeds-1)."""
-    workers: int = 2
+    workers: Count = 2
     """Runs in parallel."""
     backend: Literal["local", "ray"] = "local"
     """local processes, or a Ray cluster."""
@@ -185,8 +183,7 @@ def sweep_main(argv: list[str], prog: str) -> int:
     from rlfoundations.experiments.sweep import grid, label_of, make_jobs, run_jobs
     from rlfoundations.trainer import settings_for
 
-    s = tyro.cli(SweepSettings, args=argv, prog=prog)
-    require(s, ">= 1", "seeds", "workers")
+    s = check(tyro.cli(SweepSettings, args=argv, prog=prog))
     axes = {k: [_value(v) for v in _split_top(vals)]
             for k, vals in (_pair(g, "--grid") for g in s.grid)}
     common = {k: _value(v) for k, v in (_pair(x, "--set") for x in s.set)}

@@ -1,53 +1,55 @@
-"""``rlf train reinforce|a2c|ppo [OPTIONS]``: the options are the algorithm's settings."""
+"""``rlf train ALGO [OPTIONS]``: the options are the fields of the algorithm's settings class
+(``rlfoundations.settings``), with the env's preset as their defaults."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
+from dataclasses import dataclass
 
 import tyro
 
+from rlfoundations.settings import ALGORITHM_SETTINGS, check, make_settings, settings_class
 
-def _scan(argv: list[str], flag: str) -> str | None:
-    """The value given to ``flag`` in argv (``--flag X`` or ``--flag=X``), if any."""
-    for i, arg in enumerate(argv):
-        if arg == flag and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith(flag + "="):
-            return arg.split("=", 1)[1]
-    return None
+HELP = ("-h", "--help")
 
 
-def _main(algo: str, argv: list[str], prog: str) -> int:
-    from rlfoundations.trainer import Trainer, algorithm, settings_for
+@dataclass
+class _Where:
+    """The two settings that pick the defaults (the preset) of all the others."""
 
-    cls = algorithm(algo)[1]
-    # The preset for --env (or --preset) supplies the defaults the options then override.
-    early = {k: v for k, v in (("env", _scan(argv, "--env")),
-                               ("preset", _scan(argv, "--preset"))) if v is not None}
-    defaults = settings_for(algo, **early)
-    settings = tyro.cli(cls, args=argv, prog=prog, default=defaults,
-                        description=(cls.__doc__ or "").strip())
-    settings.validate()
-    trainer = Trainer(algo, settings)
+    env: str = "CartPole-v1"
+    preset: str | None = None
+
+
+def usage() -> str:
+    lines = ["usage: rlf train ALGO [OPTIONS]   (rlf train ALGO --help for its options)", ""]
+    for name, cls in ALGORITHM_SETTINGS.items():
+        lines.append(f"  {name:<10} {(cls.__doc__ or '').strip().splitlines()[0]}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str], prog: str) -> int:
+    if not argv or argv[0] in HELP:
+        print(usage())
+        return 0
+    cls = settings_class(argv[0])
+    argv, prog = argv[1:], f"{prog} {argv[0]}"
+    # First pass: only --env and --preset (tyro parses them, ignoring the rest), so that the
+    # preset for the env supplies the defaults that the options of the second pass override.
+    where, _ = tyro.cli(_Where, args=[a for a in argv if a not in HELP], prog=prog,
+                        return_unknown_args=True)
+    defaults = make_settings(cls, **{k: v for k, v in dataclasses.asdict(where).items()
+                                     if v is not None})
+    settings = check(tyro.cli(cls, args=argv, prog=prog, default=defaults,
+                              description=(cls.__doc__ or "").strip()))
+    from rlfoundations.trainer import Trainer
+
+    trainer = Trainer(settings)
     summary = trainer.run()
     print(json.dumps(summary))
     if trainer.run_dir is not None:
         print(f"run written to {trainer.run_dir}/ (config.json, progress.csv, summary.json, "
               "model.safetensors, learning_curve.png)", file=sys.stderr)
     return 130 if summary.get("interrupted") else 0
-
-
-def reinforce_main(argv: list[str], prog: str) -> int:
-    return _main("reinforce", argv, prog)
-
-
-def a2c_main(argv: list[str], prog: str) -> int:
-    return _main("a2c", argv, prog)
-
-
-def ppo_main(argv: list[str], prog: str) -> int:
-    return _main("ppo", argv, prog)
-
-
-__all__ = ["a2c_main", "ppo_main", "reinforce_main"]

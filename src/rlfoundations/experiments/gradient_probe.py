@@ -30,7 +30,7 @@ import torch
 
 from rlfoundations.advantages import discounted_cumsum
 from rlfoundations.envs import check_env_id, make_env
-from rlfoundations.nn import NumpyActor, Policy, make_policy
+from rlfoundations.nn import Policy, make_actor, make_policy
 from rlfoundations.rollout import Collector
 
 ESTIMATORS = ("total return", "reward-to-go", "normalized G_t", "G_t - b")
@@ -91,7 +91,7 @@ def probe(env: str = "CartPole-v1", episodes: int = 64, seed: int = 0, gamma: fl
     if policy is None:
         torch.manual_seed(seed)
         policy = make_policy(envs.single_observation_space, envs.single_action_space)
-    actor = NumpyActor(policy, np.random.default_rng(seed), envs.single_action_space)
+    actor = make_actor(policy, np.random.default_rng(seed), envs.single_action_space)
     batch = Collector(envs, actor, seed, check_env_id(env).max_episode_steps or 1000).episodes()
     envs.close()
     results = {}

@@ -24,7 +24,7 @@ from scipy import stats as sps
 from rlfoundations.experiments import stats
 from rlfoundations.experiments.sweep import make_jobs, run_jobs
 from rlfoundations.runs import read_progress, write_json
-from rlfoundations.settings import require
+from rlfoundations.settings import Count, NonNegativeInt, check
 
 ARMS = {"normalized": True, "raw": False}
 
@@ -35,38 +35,37 @@ class VarianceSettings:
 
     env: str = "CartPole-v1"
     """Gymnasium environment id."""
-    seeds: int = 10
+    seeds: Count = 10
     """Seeds per arm (the same seeds in both arms)."""
-    episodes: int = 500
+    episodes: Count = 500
     """Training episodes per run."""
-    last: int = 100
+    last: Count = 100
     """Final performance: the mean return of the last this-many episodes."""
-    window: int = 50
+    window: Count = 50
     """Moving-average window of the plotted curves."""
-    workers: int = 2
+    workers: Count = 2
     """Runs in parallel (processes, or Ray tasks)."""
     backend: Literal["local", "ray"] = "local"
     """Where the runs go: local processes, or a Ray cluster."""
     ray_address: str | None = None
     """Address of an existing Ray cluster (default: start a local one)."""
-    probe_episodes: int = 64
+    probe_episodes: NonNegativeInt = 64
     """Episodes for the gradient-variance probe at the initial policy (0: skip it)."""
     out: str = "experiments/variance"
     """Output folder: runs, variance.json, curves.png."""
 
-    def validate(self) -> None:
-        require(self, ">= 1", "seeds", "episodes", "last", "window", "workers")
+    def cross_check(self) -> None:
         if self.seeds < 2:
             raise ValueError(f"seeds must be >= 2 for any statistics, got {self.seeds}")
         if self.last > self.episodes:
             raise ValueError(f"last ({self.last}) cannot exceed episodes ({self.episodes})")
-        if self.probe_episodes == 1 or self.probe_episodes < 0:
+        if self.probe_episodes == 1:
             raise ValueError(f"probe_episodes must be 0 (skip the probe) or >= 2, "
                              f"got {self.probe_episodes}")
 
 
 def run(s: VarianceSettings, progress: bool = True) -> dict:
-    s.validate()
+    check(s)
     out = Path(s.out)
     configs = [{"normalize_returns": v} for v in ARMS.values()]
     jobs = make_jobs("reinforce", configs, range(s.seeds), out / "runs",

@@ -1,0 +1,212 @@
+"""The one on-policy path: what REINFORCE, A2C and PPO share, written once.
+
+An algorithm holds a policy pi_theta, an optional critic V_phi, one Adam optimizer over both
+(a learning rate per network), gradient clipping and learning-rate annealing; it collects
+batches in its declared mode and learns from them in its own way:
+
+    collection "episodes"  whole episodes from a fresh reset, episodes_per_update per batch
+                           (REINFORCE; the budget counts episodes)
+    collection "steps"     n_steps x num_envs transitions, episodes carried across batches
+                           (A2C, PPO; the budget counts env steps)
+
+    advantages  A_t by GAE(gamma, lambda) (``rlfoundations.advantages.gae``) with V from the
+                critic, or V = 0 without one; lambda = 1 and V = 0 give the lesson's G_t
+    learn       the algorithm's loss and how many gradient steps it takes on a batch
+
+So ``reinforce.py``, ``a2c.py`` and ``ppo.py`` differ only in ``learn``. The trainer
+(``rlfoundations.trainer``) drives any object of the ``Algorithm`` protocol below.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Generic, Literal, Protocol, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from rlfoundations.advantages import gae
+from rlfoundations.nn import Actor, Policy, make_actor, orthogonal_init, policy_for, value_for
+from rlfoundations.rollout import Batch, Collector, concat_envs
+from rlfoundations.settings import ActorCriticSettings, ReinforceSettings, TrainSettings
+
+SettingsT = TypeVar("SettingsT", bound=TrainSettings)
+
+
+class Algorithm(Protocol):
+    """What the trainer needs of an algorithm."""
+
+    name: ClassVar[str]
+    metrics: ClassVar[tuple[str, ...]]
+    """The names of the numbers ``update`` returns (columns of progress.csv)."""
+    policy: Policy
+    actor: Actor
+    env_steps: int
+    """Env transitions collected so far (autoreset steps excluded)."""
+    episodes: int
+    """Episodes finished so far."""
+
+    def collect(self, collector: Collector) -> Batch:
+        """The next batch, in the algorithm's collection mode."""
+        ...
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """Learn from ``batch``; the metrics named in ``metrics``."""
+        ...
+
+    def finished(self) -> bool:
+        """Whether the budget is spent."""
+        ...
+
+    def budget(self) -> tuple[str, int, int]:
+        """(unit, used, total): "episodes" or "env_steps", for progress bars."""
+        ...
+
+    def modules(self) -> dict[str, nn.Module]:
+        """The networks to save, by name."""
+        ...
+
+
+def adam(groups: list[dict[str, Any]]) -> torch.optim.Adam:
+    """Adam, fused where this torch build offers it on the CPU (about 3x cheaper a step)."""
+    try:
+        return torch.optim.Adam(groups, fused=True)
+    except (RuntimeError, TypeError):  # pragma: no cover - older torch builds
+        return torch.optim.Adam(groups, foreach=True)
+
+
+def grad_norm(params: list[nn.Parameter], max_norm: float | None) -> float:
+    """The global L2 norm of the gradients (before clipping), clipped to ``max_norm`` if set."""
+    if max_norm is not None:
+        return float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+    grads = [p.grad for p in params if p.grad is not None]
+    return float(torch.nn.utils.get_total_norm(grads)) if grads else 0.0
+
+
+def flat(batch: Batch, *arrays: np.ndarray) -> list[torch.Tensor]:
+    """obs, actions and any (T, N) arrays at the valid steps, as torch tensors (M, ...)."""
+    valid = batch.valid
+    out = [torch.from_numpy(np.ascontiguousarray(batch.obs[:-1][valid])),
+           torch.from_numpy(np.ascontiguousarray(batch.actions[valid]))]
+    out += [torch.from_numpy(np.ascontiguousarray(a[valid], dtype=np.float32)) for a in arrays]
+    return out
+
+
+@torch.no_grad()
+def values_of(value: nn.Module, obs: np.ndarray) -> np.ndarray:
+    """V(s) for obs of shape (T+1, N, obs_dim) -> (T+1, N), float64."""
+    shape = obs.shape[:-1]
+    v = value(torch.from_numpy(obs.reshape(-1, obs.shape[-1])))
+    return v.numpy().astype(np.float64).reshape(shape)
+
+
+class OnPolicyAlgorithm(Generic[SettingsT]):
+    """Policy pi_theta, optional critic V_phi, their optimizer, and the collection mode."""
+
+    name: ClassVar[str]
+    collection: ClassVar[Literal["episodes", "steps"]]
+    metrics: ClassVar[tuple[str, ...]]
+
+    def __init__(self, s: SettingsT, observation_space: gym.Space, action_space: gym.Space,
+                 rng: np.random.Generator):
+        self.s = s
+        self.policy = policy_for(s, observation_space, action_space)
+        self.value = (value_for(self.policy, observation_space.shape[0], s.vf_hidden,
+                                s.activation, getattr(s, "shared_trunk", False))
+                      if self.uses_critic() else None)
+        if s.ortho_init:
+            orthogonal_init(self.policy, self.value)
+        policy_params = list(self.policy.parameters())
+        seen = {id(p) for p in policy_params}
+        value_params = [p for p in (self.value.parameters() if self.value else [])
+                        if id(p) not in seen]  # a shared trunk belongs to the policy group
+        self.params = policy_params + value_params
+        groups = [{"params": policy_params, "lr": s.lr, "initial_lr": s.lr}]
+        if value_params:
+            vf_lr = s.lr if s.vf_lr is None else s.vf_lr
+            groups.append({"params": value_params, "lr": vf_lr, "initial_lr": vf_lr})
+        self.optimizer = adam(groups)
+        self.actor = make_actor(self.policy, rng, action_space)
+        # Minibatch shuffling (fixed-length rollouts): drawn first from rng, before any action
+        # noise, so a seed gives the same run as before this base class existed.
+        self.generator = (torch.Generator().manual_seed(int(rng.integers(2**62)))
+                          if self.collection == "steps" else None)
+        self.env_steps = 0
+        self.episodes = 0
+        self._used_before_batch = 0
+
+    # ------------------------------------------------------------ declared by subclasses
+    def uses_critic(self) -> bool:
+        """Whether the algorithm learns V_phi (A2C, PPO; REINFORCE with a value baseline)."""
+        return True
+
+    def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
+        """The algorithm's loss and gradient steps on ``batch``; its metrics."""
+        raise NotImplementedError
+
+    # ---------------------------------------------------------------------- the path
+    def modules(self) -> dict[str, nn.Module]:
+        return {"policy": self.policy} | ({"value": self.value} if self.value else {})
+
+    def budget(self) -> tuple[str, int, int]:
+        unit = self.s.budget_unit
+        return unit, self.episodes if unit == "episodes" else self.env_steps, self.s.budget
+
+    def finished(self) -> bool:
+        _, used, total = self.budget()
+        return used >= total
+
+    def collect(self, collector: Collector) -> Batch:
+        self._used_before_batch = self.budget()[1]
+        if self.collection == "episodes":
+            s = self.s
+            assert isinstance(s, ReinforceSettings)
+            rounds = s.episodes_per_update // s.num_envs
+            batches = [collector.episodes() for _ in range(rounds)]
+            batch = batches[0] if rounds == 1 else concat_envs(batches)
+        else:
+            assert isinstance(self.s, ActorCriticSettings)
+            batch = collector.steps(self.s.n_steps)
+        self.env_steps += batch.num_steps
+        self.episodes += len(batch.episode_returns)
+        return batch
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """Anneal the learning rates to the budget left before this batch, then learn."""
+        left = max(0.0, 1.0 - self._used_before_batch / self.s.budget)
+        factor = left if self.s.anneal_lr else 1.0
+        for group in self.optimizer.param_groups:
+            group["lr"] = group["initial_lr"] * factor
+        return self.learn(batch, left) | {"lr": self.s.lr * factor}
+
+    def advantages(self, batch: Batch, gae_lambda: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A_t, returns A_t + V(s_t), V(s_t)), each (T, N), by GAE(gamma, ``gae_lambda``) on
+        rewards times reward_scale; V = 0 without a critic, so lambda = 1 gives G_t."""
+        if self.value is None:
+            v = np.zeros(batch.obs.shape[:2])
+        else:
+            v = values_of(self.value, batch.obs)
+        rewards = batch.rewards * self.s.reward_scale
+        advantages, returns = gae(rewards, v[:-1], v[1:], batch.terminated, batch.truncated,
+                                  self.s.gamma, gae_lambda, batch.valid)
+        return advantages, returns, v[:-1]
+
+    def loss(self, pg_loss: torch.Tensor, value_loss: torch.Tensor | None,
+             entropy: torch.Tensor) -> torch.Tensor:
+        """L = L^PG + vf_coef L^VF - ent_coef H (terms that are off are left out)."""
+        loss = pg_loss
+        if value_loss is not None:
+            loss = loss + self.s.vf_coef * value_loss
+        if self.s.ent_coef:
+            loss = loss - self.s.ent_coef * entropy
+        return loss
+
+    def step(self, loss: torch.Tensor) -> float:
+        """One optimizer step on ``loss``; the gradient norm before clipping."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        norm = grad_norm(self.params, self.s.max_grad_norm)
+        self.optimizer.step()
+        return norm
