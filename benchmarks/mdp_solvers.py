@@ -37,12 +37,8 @@ from rich.console import Console
 from rich.table import Table
 
 from rlfoundations.mdp import TabularMDP, policy_iteration, value_iteration
-from rlfoundations.mdp.bellman import (
-    SweepOperator,
-    bellman_backup,
-    max_over_actions,
-    num_threads,
-)
+from rlfoundations.mdp.bellman import bellman_backup, max_over_actions, operator
+from rlfoundations.mdp.kernel import SweepOperator, num_threads
 
 A, K, SEED = 5, 20, 0
 
@@ -232,12 +228,12 @@ def case_1m(S: int, tol: float, reps: int) -> dict:
     qbuf, Vn = np.empty(S * A), np.empty(S)
     plain = sp.csr_matrix(mdp.P)
     out["scipy_matvec_s"], _ = median_time(lambda: plain @ V, reps)
-    threaded = SweepOperator(mdp._P_eff, blocked=False)
+    threaded = SweepOperator(mdp.P_eff, blocked=False)
     out["threaded_matvec_s"], _ = median_time(lambda: threaded.matvec(V, qbuf), reps)
+    op = operator(mdp)  # the solvers' cached operator, blocked now
     t0 = time.perf_counter()
-    op = SweepOperator(mdp._P_eff, blocked=True)
+    op.block()
     out["block_build_s"] = time.perf_counter() - t0
-    mdp._operator = op  # the solvers' cached operator
     op.matvec(V, qbuf)
     out["matvec_s"], _ = median_time(lambda: op.matvec(V, qbuf), reps)
 

@@ -7,8 +7,8 @@ import pytest
 import scipy.sparse as sp
 
 from rlfoundations.mdp import TabularMDP, policy_evaluation, value_iteration
-from rlfoundations.mdp.bellman import SweepOperator
 from rlfoundations.mdp.examples import three_state
+from rlfoundations.mdp.kernel import SweepOperator
 
 
 def _P():

@@ -103,7 +103,9 @@ def test_gamma_one_without_terminal_raises_clear_error():
         policy_evaluation(m, pi)
     with pytest.raises(ValueError, match="never reaches a terminal state"):
         policy_evaluation(m, pi, method="iterative")
-    with pytest.raises(ValueError, match=r"no policy reaches a terminal state from 3 state\(s\)"):
+    # state 0 loops to itself with reward 0: terminal in all but name, so only 1 and 2 fail
+    with pytest.raises(ValueError, match=r"no policy reaches a terminal state from 2 state\(s\): "
+                                         r"s=1, s=2"):
         value_iteration(m)
 
 
@@ -265,7 +267,7 @@ def test_optimal_value_dominates_every_policy(mdp, seed):
 def test_policies_never_use_unavailable_actions(mdp):
     Q = value_iteration(mdp).Q
     for pi in (greedy_policy(Q), softmax_policy(Q, 0.7), epsilon_greedy_policy(Q, 0.4)):
-        assert not pi[~mdp._q_mask].any()
+        assert not pi[~mdp.q_mask].any()
         np.testing.assert_allclose(pi.sum(axis=1), 1.0)
 
 

@@ -97,7 +97,7 @@ def _solve(s: SolveSettings):
                                           max_iter=s.iterations or 100_000)
     else:
         if s.policy == "uniform":
-            pi = M.uniform_policy(model._q_mask)
+            pi = M.uniform_policy(model.q_mask)
         else:
             Qstar = M.value_iteration(model, tol=s.tol).Q
             pi = (M.greedy_policy(Qstar) if s.policy == "greedy"

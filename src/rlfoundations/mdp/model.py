@@ -15,12 +15,24 @@ their rows of P and R are ignored. Actions an ``action_mask`` marks unavailable 
 Q(s,a) = -inf from the solvers, so no policy built from Q ever picks them.
 
 Validation runs in O(nnz) (never O(S^2)) and raises ValueError naming the offending state,
-action or row.
+action or row. Round-off is treated alike in both directions: a row may sum to 1 within
+1e-8, and a probability within 1e-8 below 0 (a complement computed as 1 - sum) is read as
+0; a real negative probability is refused.
+
+Rows that sum to less than 1 (a truncated Poisson, as in Jack's car rental) are refused by
+default; ``missing_mass="terminates"`` reads the missing mass as the probability that the
+episode ends there, with value 0: Q(s,a) = R(s,a) + gamma sum_s' P(s'|s,a) V(s') holds as
+written, with sum_s' P(s'|s,a) <= 1.
+
+Absorbing states: a state that every available action leaves only to itself, with reward
+0, has V = 0 under every policy. At gamma = 1 such states count as terminal (``absorbing``),
+so an episodic problem built the natural way (the gambler's 0 and 100 as self-loops) solves.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -68,13 +80,24 @@ class TabularMDP:
     grid : (rows, cols) when the first rows*cols states are the cells of a grid, row-major
         (used only to draw tables).
     name : a label for tables.
+    missing_mass : "error" (default): every live row of P sums to 1; "terminates": a row may
+        sum to less, the rest being the probability that the episode ends (value 0).
 
     Attributes
     ----------
     S, A : numbers of states and actions.
     P : CSR (S*A, S), row s*A + a = P(.|s,a), as validated.
     R : (S, A) expected rewards R(s,a).
-    gamma, initial (S,), terminal (S,) bool, action_mask (S, A) bool.
+    gamma, initial (S,), terminal (S,) bool, action_mask (S, A) bool, missing_mass.
+    q_mask : (S, A) bool, where Q(s,a) is defined: the available actions, and every action
+        of a terminal state that has none available (its Q row is 0, not -inf).
+    has_mask : whether some Q(s,a) is undefined (-inf in the solvers).
+    P_eff, R_eff : P and R with the rows of terminal states and unavailable actions zeroed,
+        what the Bellman backups use.
+    absorbing : (S,) bool, non-terminal states that every available action keeps in place
+        with reward 0.
+    leaks : (S*A,) bool, live rows of P that sum to less than 1 (``missing_mass``).
+    row_sum_error : max |sum_s' P(s'|s,a) - 1| over the live rows that do not leak.
     """
 
     def __init__(
@@ -90,7 +113,11 @@ class TabularMDP:
         action_mask: Any = None,
         grid: tuple[int, int] | None = None,
         name: str | None = None,
+        missing_mass: str = "error",
     ) -> None:
+        if missing_mass not in ("error", "terminates"):
+            raise ValueError(f"missing_mass must be 'error' or 'terminates', got {missing_mass!r}")
+        self.missing_mass = missing_mass
         self.gamma = _check_gamma(gamma)
         self.P, self.S, self.A = _to_stacked_csr(P)
         S, A = self.S, self.A
@@ -101,8 +128,8 @@ class TabularMDP:
         self.action_mask = _check_mask(action_mask, S, A, self.terminal, self)
         # Where Q(s,a) is defined: available actions; every action of a terminal state that
         # has none available (so its Q row is 0, not -inf).
-        self._q_mask = self.action_mask | (self.terminal & ~self.action_mask.any(axis=1))[:, None]
-        self.has_mask = bool(not self._q_mask.all())
+        self.q_mask = self.action_mask | (self.terminal & ~self.action_mask.any(axis=1))[:, None]
+        self.has_mask = bool(not self.q_mask.all())
         self._check_probabilities()
         self.R = _to_expected_reward(R, self.P, S, A, self)
         self.initial = _check_initial(initial, S, self)
@@ -143,13 +170,21 @@ class TabularMDP:
             row = int(np.searchsorted(P.indptr, k, side="right") - 1)
             raise ValueError(f"{self._row_label(row)} has a non-finite probability "
                              f"{data[k]} at s'={int(P.indices[k])}; probabilities must be finite")
-        if data.size and data.min() < 0:
+        if data.size and data.min() < -ROW_SUM_TOL:
             k = int(np.argmin(data))
             row = int(np.searchsorted(P.indptr, k, side="right") - 1)
             raise ValueError(f"{self._row_label(row)} has a negative probability {data[k]:.6g} "
-                             f"at s'={int(P.indices[k])}; probabilities must be >= 0")
+                             f"at s'={int(P.indices[k])}; probabilities must be >= 0 "
+                             f"(round-off down to -{ROW_SUM_TOL:g} is read as 0)")
+        if data.size and data.min() < 0:  # round-off: clip to 0, on our own copy of P
+            self.P = P = P.copy()
+            np.maximum(P.data, 0.0, out=P.data)
+            P.eliminate_zeros()
+            data = P.data
         sums = _segment_sums(data, P.indptr)
-        off = np.abs(sums - 1.0) > ROW_SUM_TOL
+        leaking = (sums < 1.0 - ROW_SUM_TOL) if self.missing_mass == "terminates" else \
+            np.zeros(sums.shape, dtype=bool)
+        off = (np.abs(sums - 1.0) > ROW_SUM_TOL) & ~leaking
         # Rows that are ignored (terminal states, unavailable actions) may also be all zero.
         ignored = (~self.action_mask | self.terminal[:, None]).ravel()
         off &= ~(ignored & (np.abs(sums) <= ROW_SUM_TOL))
@@ -157,12 +192,16 @@ class TabularMDP:
             row = int(np.flatnonzero(off)[0])
             extra = ("; an all-zero row is allowed only for a terminal state or an unavailable "
                      "action") if abs(sums[row]) <= ROW_SUM_TOL else ""
+            if sums[row] < 1.0 and not extra:
+                extra = ("; if the missing mass means the episode ends, pass "
+                         "missing_mass='terminates'")
             raise ValueError(f"{self._row_label(row)} sums to {sums[row]:.10g}, not 1 "
                              f"(tolerance {ROW_SUM_TOL:g}){extra}")
         # How far the live rows are from summing to 1 (within ROW_SUM_TOL, by the check
         # above): the span bounds of value iteration hold only when this is ~0.
         live = ~ignored
-        self.row_sum_error = float(np.max(np.abs(sums[live] - 1.0), initial=0.0))
+        self.leaks = leaking & live
+        self.row_sum_error = float(np.max(np.abs(sums[live & ~leaking] - 1.0), initial=0.0))
 
     def _build_effective(self) -> None:
         """P_eff, R_eff: rows of terminal states and unavailable actions zeroed."""
@@ -172,12 +211,21 @@ class TabularMDP:
             P_eff = sp.diags_array(keep, format="csr") @ self.P
             P_eff = sp.csr_matrix(P_eff)
             P_eff.eliminate_zeros()
-            self._P_eff = P_eff
-            self._R_eff = np.where(ignored.reshape(self.S, self.A), 0.0, self.R)
+            self.P_eff = P_eff
+            self.R_eff = np.where(ignored.reshape(self.S, self.A), 0.0, self.R)
         else:
-            self._P_eff = self.P
-            self._R_eff = self.R
-        self._operator = None
+            self.P_eff = self.P
+            self.R_eff = self.R
+
+    @functools.cached_property
+    def absorbing(self) -> np.ndarray:
+        """Non-terminal states that every available action keeps in place, reward 0 (S,);
+        computed on first use (the gamma = 1 checks), O(S A log nnz)."""
+        S, A = self.S, self.A
+        rows = np.arange(S * A)
+        stay = np.asarray(self.P_eff[rows, rows // A]).ravel()  # P(s|s,a), row s*A + a
+        stays = (np.abs(stay - 1.0) <= ROW_SUM_TOL).reshape(S, A) & (self.R_eff == 0.0)
+        return ~self.terminal & np.where(self.action_mask, stays, True).all(axis=1)
 
     # ------------------------------------------------------------ transforms
     def with_gamma(self, gamma: float) -> TabularMDP:
@@ -201,6 +249,9 @@ class TabularMDP:
         """
         pi = np.asarray(policy)
         S, A = self.S, self.A
+        if pi.ndim == 1 and pi.shape == (S,) and not np.issubdtype(pi.dtype, np.integer):
+            raise TypeError(f"policy of shape (S,) = ({S},) must hold integer actions; got dtype "
+                            f"{pi.dtype} (for probabilities pass an (S, A) = ({S}, {A}) array)")
         if pi.ndim == 1 and pi.shape == (S,) and np.issubdtype(pi.dtype, np.integer):
             if pi.min(initial=0) < 0 or pi.max(initial=0) >= A:
                 s = int(np.flatnonzero((pi < 0) | (pi >= A))[0])
@@ -243,19 +294,19 @@ class TabularMDP:
         pi = np.asarray(policy, dtype=np.float64)
         actions = np.argmax(pi, axis=1)
         if np.array_equal(pi[np.arange(S), actions], np.ones(S)):  # deterministic: pick rows
-            out = self._P_eff[np.arange(S) * A + actions]
+            out = self.P_eff[np.arange(S) * A + actions]
             out.eliminate_zeros()
             return out
         Pi = sp.csr_matrix(
             (np.asarray(policy, dtype=np.float64).ravel(), np.arange(S * A),
              np.arange(0, S * A + 1, A)), shape=(S, S * A))
-        out = sp.csr_matrix(Pi @ self._P_eff)
+        out = sp.csr_matrix(Pi @ self.P_eff)
         out.eliminate_zeros()
         return out
 
     def R_pi(self, policy: np.ndarray) -> np.ndarray:
         """R_pi(s) = sum_a pi(a|s) R(s,a), shape (S,); 0 at terminal states."""
-        return np.einsum("sa,sa->s", np.asarray(policy, dtype=np.float64), self._R_eff)
+        return np.einsum("sa,sa->s", np.asarray(policy, dtype=np.float64), self.R_eff)
 
     def __repr__(self) -> str:
         extra = []

@@ -43,13 +43,15 @@ otherwise (I - P_pi) is singular and a ValueError names the states.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-from .bellman import SweepOperator, advantage, bellman_backup, max_over_actions, operator
+from .bellman import advantage, bellman_backup, max_over_actions, operator
+from .kernel import SweepOperator
 from .model import TabularMDP
 from .policies import greedy_policy, uniform_policy
 
@@ -90,21 +92,52 @@ class SolveResult:
 SPAN_ROW_SUM_TOL = 1e-12
 
 
-def _span_ok(mdp: TabularMDP) -> bool:
-    """Whether the span (MacQueen) bounds hold: no terminal states, and every live row of P
-    sums to 1 to 1e-12. They need T(V + c) = T V + gamma c; with rows off by the 1e-8 the
-    model accepts, the error gamma c 1e-8 / (1 - gamma) can exceed tol, so such models
-    use the sup-norm bound, which holds for any substochastic P."""
-    return not mdp.terminal.any() and mdp.row_sum_error <= SPAN_ROW_SUM_TOL
+def _check_tol(tol: float) -> None:
+    if tol < 0 or not np.isfinite(tol):
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
 
-def _stop_bound(d_max: float, d_min: float, gamma: float, span: bool) -> tuple[float, float]:
-    """(bound on ||V' - V*||, shift) for V' = T V + shift, from d = T V - V."""
+
+def _span_ok(mdp: TabularMDP) -> bool:
+    """Whether the span (MacQueen) bounds hold: no terminal states, no leaking rows, and every
+    live row of P sums to 1 to 1e-12. They need T(V + c) = T V + gamma c; with rows off by
+    the 1e-8 the model accepts, the error gamma c 1e-8 / (1 - gamma) can exceed tol, so such
+    models use the sup-norm bound, which holds for any substochastic P."""
+    return (not mdp.terminal.any() and not mdp.leaks.any()
+            and mdp.row_sum_error <= SPAN_ROW_SUM_TOL)
+
+
+class Stop(NamedTuple):
+    """The verdict of :func:`stopping_rule` after one sweep V -> T V."""
+
+    done: bool
+    """Stop now: the returned point is within ``bound`` of the fixed point."""
+    at_V: bool
+    """Return V + shift (the span bound read at V; no new backup needed), not T V + shift."""
+    shift: float
+    bound: float
+
+
+def stopping_rule(d: np.ndarray, gamma: float, tol: float, span: bool) -> Stop:
+    """When to stop iterating a gamma-contraction T, from d = T V - V (module docstring).
+
+        gamma = 1          stop when ||d||_inf <= tol (no bound: ``bound`` is inf)
+        span, at V         (max d - min d) / (2 (1 - gamma)) <= tol: return
+                           V + (max d + min d) / (2 (1 - gamma))
+        span, at T V       c (max d - min d) / 2 <= tol: return T V + c (max d + min d) / 2
+        sup                c ||d||_inf <= tol: return T V,   c = gamma / (1 - gamma)
+    """
+    d_max, d_min = float(d.max(initial=0.0)), float(d.min(initial=0.0))
     if gamma >= 1.0:
-        return np.inf, 0.0
+        return Stop(max(d_max, -d_min) <= tol, False, 0.0, np.inf)
     c = gamma / (1.0 - gamma)
     if span:
-        return c * (d_max - d_min) / 2.0, c * (d_max + d_min) / 2.0
-    return c * max(d_max, -d_min), 0.0
+        at_v = (d_max - d_min) / (2.0 * (1.0 - gamma))
+        if at_v <= tol:
+            return Stop(True, True, (d_max + d_min) / (2.0 * (1.0 - gamma)), at_v)
+        bound = c * (d_max - d_min) / 2.0
+        return Stop(bound <= tol, False, c * (d_max + d_min) / 2.0, bound)
+    bound = c * max(d_max, -d_min)
+    return Stop(bound <= tol, False, 0.0, bound)
 
 
 def _onehot(actions: np.ndarray, A: int) -> np.ndarray:
@@ -125,9 +158,11 @@ def _greedy(Q: np.ndarray) -> np.ndarray:
     return _onehot(best, Q.shape[1])
 
 
-def _final(mdp: TabularMDP, V: np.ndarray, **kw) -> SolveResult:
-    """Q = backup(V), the greedy policy and the residual ||T V - V|| at the returned V."""
-    Q = bellman_backup(mdp, V)
+def _final(mdp: TabularMDP, V: np.ndarray, Q: np.ndarray | None = None, **kw) -> SolveResult:
+    """The result at V: Q = backup(V) (unless given), its greedy policy, and the residual
+    ||T V - V||_inf."""
+    if Q is None:
+        Q = bellman_backup(mdp, V)
     TV = max_over_actions(mdp, Q)
     residual = float(np.max(np.abs(TV - V), initial=0.0))
     return SolveResult(V=V, Q=Q, policy=_greedy(Q), residual=residual,
@@ -166,9 +201,12 @@ def _episodic_pins(mdp: TabularMDP, P_pi: sp.csr_matrix, R_pi: np.ndarray) -> np
     leaving = labels[coo.row] != labels[coo.col]
     open_class = np.zeros(n, dtype=bool)
     open_class[labels[coo.row[leaving]]] = True
+    # missing mass (missing_mass="terminates") ends the episode: those states reach the end
+    ends = ~mdp.terminal & (np.asarray(P_pi.sum(axis=1)).ravel() < 1.0 - 1e-8)
+    open_class[labels[ends]] = True
     reward = np.bincount(labels, weights=np.abs(R_pi), minlength=n)
     pinned = ((~open_class) & (reward == 0.0))[labels] | mdp.terminal
-    bad = ~_reaches(P_pi, pinned) if not pinned.all() else np.zeros(S, dtype=bool)
+    bad = ~_reaches(P_pi, pinned | ends) if not pinned.all() else np.zeros(S, dtype=bool)
     if bad.any():
         raise ValueError(
             f"gamma = 1 and the policy never reaches a terminal state from {_describe(mdp, bad)}"
@@ -218,10 +256,9 @@ def policy_evaluation(
     """
     if method not in ("exact", "iterative"):
         raise ValueError(f"method must be 'exact' or 'iterative', got {method!r}")
-    if tol < 0 or not np.isfinite(tol):
-        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    _check_tol(tol)
     pi = mdp.check_policy(policy)
-    pi[mdp.terminal] = uniform_policy(mdp._q_mask[mdp.terminal])
+    pi[mdp.terminal] = uniform_policy(mdp.q_mask[mdp.terminal])
     gamma, S = mdp.gamma, mdp.S
     P_pi, R_pi = mdp.P_pi(pi), mdp.R_pi(pi)
     pinned = _episodic_pins(mdp, P_pi, R_pi) if gamma >= 1.0 else mdp.terminal
@@ -253,54 +290,78 @@ def policy_evaluation(
 
 
 def _iterate_policy(mdp, P_pi, R_pi, tol, max_iter, inplace, iterations, trace):
+    """V_{k+1} = R_pi + gamma P_pi V_k (Jacobi), or Gauss-Seidel sweeps (``inplace``)."""
     gamma, S = mdp.gamma, mdp.S
     V = np.zeros(S)
     traj = [V.copy()] if trace else None
-    span = _span_ok(mdp) and not inplace
-    if inplace:
+    span = _span_ok(mdp) and not inplace and iterations is None
+    if inplace:  # (I - gamma L) V' = R_pi + gamma U V, L/U: the strictly lower/upper parts
         lower = sp.csr_matrix(sp.tril(P_pi, k=-1, format="csr") * (-gamma)
                               + sp.eye_array(S, format="csr"))
         upper = sp.csr_matrix(sp.triu(P_pi, k=0, format="csr"))
     else:
         op = SweepOperator(P_pi)
-    limit = iterations if iterations is not None else max_iter
-    bound, converged, k = np.inf, False, 0
-    for step in range(1, limit + 1):  # a loop over sweeps; each sweep is vectorized
+    stop, k = Stop(False, False, 0.0, np.inf), 0
+    for step in range(1, (iterations or max_iter) + 1):  # a loop over sweeps, each vectorized
         k = step
         if inplace:
             rhs = R_pi + gamma * (upper @ V)
-            Vn = spla.spsolve_triangular(lower, rhs, lower=True, unit_diagonal=True)
+            TV = spla.spsolve_triangular(lower, rhs, lower=True, unit_diagonal=True)
         else:
-            Vn = op.matvec(gamma * V, init=R_pi)  # R_pi + gamma P_pi V in one pass
-        d = Vn - V
-        d_max, d_min = float(d.max()), float(d.min())
-        bound, shift = _stop_bound(d_max, d_min, gamma, span)
-        V = Vn
+            TV = op.matvec(gamma * V, init=R_pi)  # R_pi + gamma P_pi V in one pass
+        stop = stopping_rule(TV - V, gamma, tol, span)
+        if stop.done and stop.at_V and iterations is None:
+            V = V + stop.shift
+            break
+        V = TV
         if trace:
             traj.append(V.copy())
-        if iterations is not None:
-            continue
-        if (gamma < 1.0 and bound <= tol) or (gamma >= 1.0 and max(d_max, -d_min) <= tol):
-            if shift:
-                V = V + shift
-            converged = True
+        if stop.done and iterations is None:
+            V = V + stop.shift
             break
+    converged = stop.done
     if iterations is not None:
-        converged = gamma < 1.0 and bound <= tol
-    return V, k, bound, converged, (np.array(traj) if trace else None)
+        converged = gamma < 1.0 and stop.bound <= tol
+    return V, k, stop.bound, converged, (np.array(traj) if trace else None)
 
 
 # ---------------------------------------------------------- value iteration
 def _check_episodic(mdp: TabularMDP) -> None:
-    """gamma = 1: every state must reach a terminal state under some action sequence."""
-    if mdp.terminal.all():
+    """gamma = 1: every state must reach the end of the episode (a terminal or absorbing
+    state, or a row with missing mass) under some action sequence."""
+    ends = mdp.terminal | mdp.absorbing
+    if ends.all():
         return
-    P = mdp._P_eff.tocoo()
+    P = mdp.P_eff.tocoo()
     graph = sp.csr_matrix((np.ones(P.nnz), (P.row // mdp.A, P.col)), shape=(mdp.S, mdp.S))
-    bad = ~_reaches(graph, mdp.terminal)
+    ends = ends | mdp.leaks.reshape(mdp.S, mdp.A).any(axis=1)
+    bad = ~_reaches(graph, ends)
     if bad.any():
         raise ValueError(f"gamma = 1 and no policy reaches a terminal state from "
                          f"{_describe(mdp, bad)}; mark terminal states or use gamma < 1")
+
+
+def value_iteration_reference(mdp: TabularMDP, tol: float = 1e-8,
+                              max_iter: int = 100_000) -> np.ndarray:
+    """The textbook loop, kept to be read and as the test oracle of :func:`value_iteration`:
+
+        V_0 = 0;  V_{k+1}(s) = max_a [R(s,a) + gamma sum_s' P(s'|s,a) V_k(s')]
+
+    until ||V_{k+1} - V_k||_inf <= tol (1 - gamma) / gamma, which guarantees
+    ||V_{k+1} - V*||_inf <= tol (gamma < 1); at gamma = 1 until ||V_{k+1} - V_k|| <= tol.
+    Plain scipy and numpy, no buffers, no threads, no extrapolation.
+    """
+    S, A, gamma = mdp.S, mdp.A, mdp.gamma
+    eps = tol * (1.0 - gamma) / gamma if 0.0 < gamma < 1.0 else tol
+    V = np.zeros(S)
+    for _ in range(max_iter):
+        Q = mdp.R_eff + gamma * (mdp.P_eff @ V).reshape(S, A)
+        Q[~mdp.q_mask] = -np.inf
+        V_next = np.where(mdp.terminal, 0.0, Q.max(axis=1))
+        if np.max(np.abs(V_next - V)) <= eps:
+            return V_next
+        V = V_next
+    return V
 
 
 def value_iteration(
@@ -315,18 +376,19 @@ def value_iteration(
 ) -> SolveResult:
     """V*, Q* and the greedy policy by value iteration.
 
-        V_{k+1}(s) = max_a [R(s,a) + gamma sum_s' P(s'|s,a) V_k(s')],   V_0 = 0 (or V0)
+        Q_k(s,a)   = R(s,a) + gamma sum_s' P(s'|s,a) V_k(s')         (bellman_backup)
+        V_{k+1}(s) = max_a Q_k(s,a),   V_0 = 0 (or V0)                (max_over_actions)
 
-    Stops when the bound of the module docstring guarantees ||V - V*||_inf <= tol (for
-    gamma < 1; with ``extrapolate`` and no terminal states the returned V is the midpoint
-    of MacQueen's bounds, at V_k (V_k + (max d + min d) / (2 (1 - gamma))) when that is
-    within tol, else at V_{k+1} (V_{k+1} + c (max d + min d) / 2); else V_k, the last
-    iterate). V_0 = 0 makes the first backup Q_0 = R, with no pass over P. gamma = 1: stops when
-    ||V_{k+1} - V_k||_inf <= tol (no bound). ``iterations=K`` runs exactly K sweeps and
-    returns V_K (the lesson's exercise). ``trace=True`` keeps V_0, ..., V_k.
+    Stops by :func:`stopping_rule`, which guarantees ||V - V*||_inf <= tol for gamma < 1:
+    with ``extrapolate`` and no terminal states, at the midpoint of MacQueen's span bounds
+    (read at V_k, which needs no further backup, or at V_{k+1}), else at V_{k+1}.
+    V_0 = 0 makes the first backup Q_0 = R, with no pass over P. gamma = 1: stops when
+    ||V_{k+1} - V_k||_inf <= tol (no bound; greedy ties may then pick a zero-reward
+    self-loop). ``iterations=K`` runs exactly K sweeps and returns V_K (the lesson's
+    exercise). ``trace=True`` keeps V_0, ..., V_k. :func:`value_iteration_reference` is
+    the same method as a textbook loop.
     """
-    if tol < 0 or not np.isfinite(tol):
-        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    _check_tol(tol)
     if iterations is not None and iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
     gamma, S, A = mdp.gamma, mdp.S, mdp.A
@@ -336,50 +398,34 @@ def value_iteration(
     if V.shape != (S,):
         raise ValueError(f"V0 must have shape (S,) = ({S},); got {V.shape}")
     V[mdp.terminal] = 0.0
-    span = extrapolate and _span_ok(mdp)
-    qbuf, Vn, d = np.empty(S * A), np.empty(S), np.empty(S)
+    span = extrapolate and _span_ok(mdp) and iterations is None
+    Q, TV = np.empty((S, A)), np.empty(S)  # buffers, reused by every sweep
     traj = [V.copy()] if trace else None
-    limit = iterations if iterations is not None else max_iter
-    bound, converged, k = np.inf, False, 0
+    stop, k, Q_at_V = Stop(False, False, 0.0, np.inf), 0, None
     operator(mdp)
-    for step in range(1, limit + 1):  # a loop over sweeps; each sweep is one sparse mat-vec
+    for step in range(1, (iterations if iterations is not None else max_iter) + 1):
         k = step
-        Q = bellman_backup(mdp, V, out=qbuf)
-        max_over_actions(mdp, Q, out=Vn)
-        np.subtract(Vn, V, out=d)
-        d_max, d_min = float(d.max()), float(d.min())
-        if (iterations is None and span and gamma < 1.0
-                and (d_max - d_min) / (2.0 * (1.0 - gamma)) <= tol):
-            # The span bound read at V_k (module docstring): return V_k + shift, whose Q is
-            # Q_k + gamma shift since every row of P sums to 1, so no extra backup.
-            shift = (d_max + d_min) / (2.0 * (1.0 - gamma))
-            bound = (d_max - d_min) / (2.0 * (1.0 - gamma))
-            if trace:
-                traj.append(Vn.copy())
-            V += shift
-            Q += gamma * shift
-            TV = max_over_actions(mdp, Q, out=Vn)
-            residual = float(np.max(np.abs(TV - V), initial=0.0))
-            return SolveResult(V=V.copy(), Q=Q.copy(), policy=_greedy(Q),
-                               residual=residual, gamma=gamma, iterations=k,
-                               bound=float(bound), converged=True, method="value-iteration",
-                               trace=np.array(traj) if trace else None)
-        V, Vn = Vn, V
+        bellman_backup(mdp, V, out=Q)   # Q_k = R + gamma P V_k
+        max_over_actions(mdp, Q, out=TV)  # V_{k+1} = max_a Q_k
+        stop = stopping_rule(TV - V, gamma, tol, span)
         if trace:
-            traj.append(V.copy())
-        if iterations is not None:
-            bound = _stop_bound(d_max, d_min, gamma, False)[0]
-            continue
-        bound, shift = _stop_bound(d_max, d_min, gamma, span)
-        if (gamma < 1.0 and bound <= tol) or (gamma >= 1.0 and max(d_max, -d_min) <= tol):
-            if shift:
-                V += shift
-            converged = True
+            traj.append(TV.copy())
+        if stop.done and stop.at_V:  # V_k + shift, whose Q is Q_k + gamma shift (rows sum to 1)
+            V += stop.shift
+            Q_at_V = Q + gamma * stop.shift
             break
-    if iterations is not None:
+        V, TV = TV, V  # V_{k+1}
+        if stop.done and iterations is None:
+            V += stop.shift
+            break
+    if iterations is not None:  # K sweeps exactly: report the sup bound at V_K
+        bound = stopping_rule(V - TV, gamma, tol, False).bound if k else np.inf
         converged = gamma < 1.0 and bound <= tol
-    return _final(mdp, V.copy(), iterations=k, bound=float(bound), converged=converged,
-                  method="value-iteration", trace=np.array(traj) if trace else None)
+    else:
+        bound, converged = stop.bound, stop.done
+    return _final(mdp, V.copy(), Q_at_V, iterations=k, bound=float(bound),
+                  converged=converged, method="value-iteration",
+                  trace=np.array(traj) if trace else None)
 
 
 # --------------------------------------------------------- policy iteration
@@ -409,7 +455,7 @@ def policy_iteration(
     stops when the policy no longer changes; ``iterations`` counts evaluations.
     """
     A = mdp.A
-    pi = uniform_policy(mdp._q_mask) if policy is None else mdp.check_policy(policy)
+    pi = uniform_policy(mdp.q_mask) if policy is None else mdp.check_policy(policy)
     current = None
     converged, k = False, 0
     for step in range(1, max_iter + 1):  # a loop over policies, each step vectorized
@@ -440,45 +486,37 @@ def modified_policy_iteration(
 
         pi_{k+1}(s) = argmax_a Q_k(s,a),   V_{k+1} = (T^{pi_{k+1}})^m V_k
 
-    m = 1 is value iteration, m -> inf policy iteration. Stops on the same bound as
-    :func:`value_iteration` (``||V - V*||_inf <= tol`` for gamma < 1).
+    m = 1 is value iteration, m -> inf policy iteration. Stops by :func:`stopping_rule` on
+    the greedy sweep, as :func:`value_iteration` (``||V - V*||_inf <= tol`` for gamma < 1).
     """
     if m < 1:
         raise ValueError(f"m must be >= 1, got {m}")
-    if tol < 0 or not np.isfinite(tol):
-        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    _check_tol(tol)
     gamma, S, A = mdp.gamma, mdp.S, mdp.A
     if gamma >= 1.0:
         _check_episodic(mdp)
     span = _span_ok(mdp)
     V = np.zeros(S)
-    qbuf, TV = np.empty(S * A), np.empty(S)
     traj = [V.copy()] if trace else None
-    rows_base = np.arange(S) * A
-    bound, converged, k = np.inf, False, 0
+    stop, k = Stop(False, False, 0.0, np.inf), 0
     for step in range(1, max_iter + 1):  # a loop over outer steps, each vectorized
         k = step
-        Q = bellman_backup(mdp, V, out=qbuf)
-        max_over_actions(mdp, Q, out=TV)
-        d = TV - V
-        d_max, d_min = float(d.max()), float(d.min())
-        bound, shift = _stop_bound(d_max, d_min, gamma, span)
-        if (gamma < 1.0 and bound <= tol) or (gamma >= 1.0 and max(d_max, -d_min) <= tol):
-            V = TV + shift
-            converged = True
+        Q = bellman_backup(mdp, V)
+        TV = max_over_actions(mdp, Q)
+        stop = stopping_rule(TV - V, gamma, tol, span)
+        if stop.done:
+            V = (V if stop.at_V else TV) + stop.shift
             if trace:
                 traj.append(V.copy())
             break
-        a = np.argmax(Q, axis=1)
-        rows = rows_base + a
-        P_pi = mdp._P_eff[rows]
-        R_pi = mdp._R_eff.reshape(-1)[rows]
-        V = TV.copy()
+        pi = _onehot(np.argmax(Q, axis=1), A)
+        P_pi, R_pi = mdp.P_pi(pi), mdp.R_pi(pi)
+        V = TV
         for _ in range(m - 1):  # partial evaluation sweeps
             V = R_pi + gamma * (P_pi @ V)
         V[mdp.terminal] = 0.0
         if trace:
             traj.append(V.copy())
-    return _final(mdp, V, iterations=k, bound=float(bound), converged=converged,
+    return _final(mdp, V, iterations=k, bound=float(stop.bound), converged=stop.done,
                   method="modified-policy-iteration",
                   trace=np.array(traj) if trace else None)
