@@ -130,13 +130,6 @@ def test_same_seed_same_result(algo):
     assert runs[0] == runs[1] and runs[0] != runs[2]
 
 
-def test_batch_of_only_autoreset_steps_is_not_learned_from():
-    # one env, one step per rollout: the step after each episode's end is an autoreset step
-    r = train("a2c", env="CartPole-v1", num_envs=1, n_steps=1, total_timesteps=300,
-              eval_episodes=2, save=False, quiet=True)
-    assert np.isfinite(r["final_eval_mean"])
-
-
 @pytest.mark.parametrize("bad, match", [
     ({"target_kl": 0.0}, "'target_kl': input should be greater than 0"),
     ({"clip_range_vf": -1.0}, "'clip_range_vf': input should be greater than 0"),

@@ -96,6 +96,10 @@ class Collector:
         """
         if self.n == 1 and isinstance(self.envs, SerialVectorEnv):
             return self._one_episode(deterministic)
+        return self._batched_episodes(deterministic)
+
+    def _batched_episodes(self, deterministic: bool) -> Batch:
+        """``episodes()`` for any vector env (the reference for ``_one_episode``)."""
         obs = self._reset()
         cap = self.max_episode_steps
         act, env_act = self.actor.act(obs, deterministic)

@@ -19,7 +19,7 @@ So ``reinforce.py``, ``a2c.py`` and ``ppo.py`` differ only in ``learn``. The tra
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Generic, Literal, Protocol, TypeVar
+from typing import Any, ClassVar, Generic, Literal, Protocol, TypeVar, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -34,6 +34,7 @@ from rlfoundations.settings import ActorCriticSettings, ReinforceSettings, Train
 SettingsT = TypeVar("SettingsT", bound=TrainSettings)
 
 
+@runtime_checkable
 class Algorithm(Protocol):
     """What the trainer needs of an algorithm."""
 

@@ -34,6 +34,15 @@ def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor,
     return -torch.min(unclipped, clipped).mean()
 
 
+def clipped_value_loss(values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor,
+                       clip_range_vf: float | None) -> torch.Tensor:
+    """L^VF = mean (V - R)^2, with V first clipped to V_old +- clip_range_vf when set
+    (Stable-Baselines3's rule; baselines takes the max of the clipped and unclipped errors)."""
+    if clip_range_vf is not None:
+        values = old_values + torch.clamp(values - old_values, -clip_range_vf, clip_range_vf)
+    return (values - returns).pow(2).mean()
+
+
 class PPO(OnPolicyAlgorithm[PPOSettings]):
     name: ClassVar[str] = "ppo"
     collection = "steps"
@@ -65,11 +74,8 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
                 if s.normalize_advantage:
                     mb_advantages = normalize(mb_advantages)
                 pg_loss = clipped_surrogate(ratio, mb_advantages, clip)
-                v = self.value(o)
-                if s.clip_range_vf is not None:
-                    v = old_values[idx] + torch.clamp(v - old_values[idx], -s.clip_range_vf,
-                                                      s.clip_range_vf)
-                value_loss = (v - returns[idx]).pow(2).mean()
+                value_loss = clipped_value_loss(self.value(o), old_values[idx], returns[idx],
+                                                s.clip_range_vf)
                 entropy = entropy.mean()
                 loss = self.loss(pg_loss, value_loss, entropy)
                 norms += self.step(loss)

@@ -31,6 +31,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from rlfoundations.advantages import discounted_cumsum
+
 from .model import TabularMDP
 from .solvers import policy_evaluation
 
@@ -73,17 +75,24 @@ def exact_policy_gradient(mdp: TabularMDP, theta) -> tuple[float, np.ndarray]:
 
 
 def _successor_sampler(mdp: TabularMDP):
-    """Draw s' ~ P(.|s,a) for a batch of rows s*A + a at once, from the CSR arrays."""
+    """Draw s' ~ P(.|s,a) for a batch of rows s*A + a at once, from the CSR arrays.
+
+    Returns (s', ended): a row that sums to less than 1 (``missing_mass="terminates"``) ends
+    the episode with the missing probability; a row that sums to 1 within round-off never
+    does (its draw is rescaled by the row's sum)."""
     P = mdp.P  # (S*A, S) CSR, row s*A + a
     cum = np.cumsum(P.data)
     start = np.concatenate([[0.0], cum])[P.indptr[:-1]]
     total = np.concatenate([[0.0], cum])[P.indptr[1:]] - start
+    scale = np.where(mdp.leaks, 1.0, total)  # leaking rows: draw u in [0, 1), end if u >= sum
 
-    def sample(rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        target = start[rows] + rng.random(rows.shape) * total[rows]
-        k = np.searchsorted(cum, target, side="right")
-        k = np.minimum(np.maximum(k, P.indptr[rows]), P.indptr[rows + 1] - 1)
-        return P.indices[k]
+    def sample(rows: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        u = rng.random(rows.shape) * scale[rows]
+        ended = u >= total[rows]
+        k = np.searchsorted(cum, start[rows] + u, side="right")
+        k = np.minimum(np.maximum(k, P.indptr[rows]), np.maximum(P.indptr[rows + 1] - 1,
+                                                                 P.indptr[rows]))
+        return P.indices[np.minimum(k, len(P.indices) - 1)], ended
 
     return sample
 
@@ -120,12 +129,10 @@ def sampled_gradients(mdp: TabularMDP, theta, episodes: int, horizon: int,
         a = np.minimum(a, A - 1)
         states[t], actions[t], valid[t] = s, a, alive
         rewards[t] = np.where(alive, mdp.R[s, a], 0.0)
-        s = np.where(alive, successor(s * A + a, rng), s)
-        alive = alive & ~mdp.terminal[s]
+        nxt, ended = successor(s * A + a, rng)
+        s = np.where(alive, nxt, s)
+        alive = alive & ~mdp.terminal[s] & ~ended
     states, actions, rewards, valid = (x[:horizon] for x in (states, actions, rewards, valid))
-    # (imported here: rlfoundations.advantages brings torch, which the tabular side avoids)
-    from rlfoundations.advantages import discounted_cumsum
-
     G = discounted_cumsum(rewards, gamma)  # each column: one episode from t = 0, then zeros
     if weighting == "baseline":
         G = G - policy_evaluation(mdp, pi, method="exact").V[states]

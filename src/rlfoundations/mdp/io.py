@@ -14,8 +14,9 @@
       "initial": [0.5, 0.5],                  optional, (S,)
       "terminal": ["done"],                   optional, names or indices
       "action_mask": [[true, true, false], ...],   optional, (S, A)
-      "grid": [rows, cols]                    optional, for drawing
-    }
+      "grid": [rows, cols],                   optional, for drawing
+      "missing_mass": "terminates"            optional: rows of P may sum to less than 1,
+    }                                         the rest ends the episode (default "error")
 
 A malformed file raises ValueError with one line naming the file and the field.
 """
@@ -34,7 +35,7 @@ import scipy.sparse as sp
 from .model import TabularMDP
 
 FIELDS = {"name", "gamma", "states", "actions", "transitions", "P", "R", "initial",
-          "terminal", "action_mask", "grid", "format", "description"}
+          "terminal", "action_mask", "grid", "format", "description", "missing_mass"}
 
 
 class _Err:
@@ -165,10 +166,14 @@ def from_dict(doc: Any, where: str = "<dict>") -> TabularMDP:
     name = doc.get("name", Path(where).stem)
     if not isinstance(name, str):
         raise err("name", f"expected a string, got {name!r}")
+    missing = doc.get("missing_mass", "error")
+    if missing not in ("error", "terminates"):
+        raise err("missing_mass", f"expected \"error\" or \"terminates\", got {missing!r}")
     try:
         return TabularMDP(P, R, float(g), initial=initial, state_names=states,
                           action_names=actions, terminal=terminal, action_mask=mask,
-                          grid=None if grid is None else tuple(grid), name=name)
+                          grid=None if grid is None else tuple(grid), name=name,
+                          missing_mass=missing)
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 
@@ -207,6 +212,8 @@ def to_dict(mdp: TabularMDP) -> dict[str, Any]:
         doc["action_mask"] = mdp.action_mask.tolist()
     if mdp.grid is not None:
         doc["grid"] = list(mdp.grid)
+    if mdp.missing_mass != "error":
+        doc["missing_mass"] = mdp.missing_mass
     return doc
 
 

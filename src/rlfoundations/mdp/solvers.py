@@ -126,7 +126,7 @@ def stopping_rule(d: np.ndarray, gamma: float, tol: float, span: bool) -> Stop:
         span, at T V       c (max d - min d) / 2 <= tol: return T V + c (max d + min d) / 2
         sup                c ||d||_inf <= tol: return T V,   c = gamma / (1 - gamma)
     """
-    d_max, d_min = float(d.max(initial=0.0)), float(d.min(initial=0.0))
+    d_max, d_min = float(d.max()), float(d.min())
     if gamma >= 1.0:
         return Stop(max(d_max, -d_min) <= tol, False, 0.0, np.inf)
     c = gamma / (1.0 - gamma)
