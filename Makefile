@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 # instead of downloading a CUDA build of several GB; the package metadata keeps a range.
 TORCH  := torch==2.13.0
 
-.PHONY: demo test test-slow lint bench bench-rl clean
+.PHONY: demo test test-slow lint typecheck bench bench-rl clean
 
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
@@ -31,7 +31,10 @@ demo: $(VENV)/.installed
 lint: $(VENV)/.installed-dev
 	$(VENV)/bin/ruff check src tests benchmarks
 
-test: lint
+typecheck: $(VENV)/.installed-dev
+	$(VENV)/bin/mypy
+
+test: lint typecheck
 	$(PY) -m pytest -q -n 2
 
 test-slow: $(VENV)/.installed-dev

@@ -44,18 +44,20 @@ def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
     env = gym.make(env_id, render_mode="rgb_array")
     actor = make_actor(policy, np.random.default_rng(seed), env.action_space)
     obs, _ = env.reset(seed=seed)
-    frames, total = [env.render()], 0.0
+    frames: list[np.ndarray] = [np.asarray(env.render())]
+    total = 0.0
     for _ in range(max_frames):
         _, env_action = actor.act(np.asarray(obs, dtype=np.float32)[None], deterministic=True)
         obs, reward, terminated, truncated, _ = env.step(env_action[0])
         total += float(reward)
-        frames.append(env.render())
+        frames.append(np.asarray(env.render()))
         if terminated or truncated:
             break
     env.close()
     path = Path(path)
     data = iio.imwrite("<bytes>", np.stack(frames[::2]), extension=".gif",
                        duration=int(2000 / fps), loop=0)
+    assert isinstance(data, bytes)  # imageio returns the encoded file for "<bytes>"
     atomic_write(path, data)
     return path, total
 

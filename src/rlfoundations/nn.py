@@ -165,9 +165,10 @@ def make_policy(observation_space: gym.Space, action_space: gym.Space,
     if kind != "auto" and kind != fits:
         raise TypeError(f"a {kind} policy does not fit the action space {action_space}; "
                         f"it needs a {fits} policy")
-    if fits == "categorical":
+    if isinstance(action_space, gym.spaces.Discrete):
         return CategoricalPolicy(obs_dim, int(action_space.n),
                                  (64, 64) if hidden is None else hidden, activation)
+    assert isinstance(action_space, gym.spaces.Box)
     return GaussianPolicy(obs_dim, action_space.shape[0], (64,) if hidden is None else hidden,
                           activation, log_std_init)
 
@@ -309,7 +310,7 @@ class NumpyActor(Actor):
         super().__init__(policy, rng, action_space)
         # .numpy() on a CPU tensor shares its memory: these are views, never stale.
         self.layers = [(m.weight.detach().numpy().T, m.bias.detach().numpy())
-                       for m in modules[::2]]
+                       for m in modules[::2] if isinstance(m, nn.Linear)]  # all are, above
         self.relu = policy.activation == "relu"
 
     def forward(self, obs: np.ndarray) -> np.ndarray:

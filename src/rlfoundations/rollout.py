@@ -13,6 +13,7 @@ episode bootstraps from, V(s_T).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from gymnasium.vector import VectorEnv
@@ -139,6 +140,7 @@ class Collector:
         batch bookkeeping (masks, per-step array ops) costs more than a CartPole step, and
         this is the lesson's setting. Same batch, same random numbers, same returns
         (tests/test_rollout.py compares the two)."""
+        assert isinstance(self.envs, SerialVectorEnv)
         env = self.envs.envs[0]
         obs, _ = env.reset(seed=self.seed)
         self.seed, self._obs = None, None
@@ -208,7 +210,7 @@ def concat_envs(batches: list[Batch]) -> Batch:
     invalid steps (observations padded by repeating the last, so every value stays finite)."""
     T = max(b.rewards.shape[0] for b in batches)
 
-    def pad(x: np.ndarray, rows: int, mode: str) -> np.ndarray:
+    def pad(x: np.ndarray, rows: int, mode: Literal["edge", "constant"]) -> np.ndarray:
         widths = [(0, rows - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
         return np.pad(x, widths, mode=mode)
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass
-from functools import cache
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
@@ -235,11 +234,16 @@ def settings_class(algo: str) -> type[TrainSettings]:
 
 
 # ------------------------------------------------------------------ validation
-@cache
-def _adapter(cls: type):
-    from pydantic import TypeAdapter
+_ADAPTERS: dict[type, Any] = {}
 
-    return TypeAdapter(cls)
+
+def _adapter(cls: type) -> Any:
+    """pydantic's TypeAdapter of ``cls``, built once (building one costs about 5 ms)."""
+    if cls not in _ADAPTERS:
+        from pydantic import TypeAdapter
+
+        _ADAPTERS[cls] = TypeAdapter(cls)
+    return _ADAPTERS[cls]
 
 
 def validate(cls: type[S], values: dict[str, Any], where: str = "settings",

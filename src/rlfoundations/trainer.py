@@ -101,7 +101,7 @@ class Trainer:
         updates = env_steps = 0  # env_steps: of the batches fully processed (logged)
         train_s = 0.0
         next_eval = s.eval_every if s.eval_every else None
-        solved_at = (None, None)
+        solved_at: tuple[int | None, float | None] = (None, None)
         last_eval = (float("nan"), float("nan"))
         returns: list[float] = []
         last_flush = time.perf_counter()
@@ -176,6 +176,7 @@ class Trainer:
     def _save(self, returns: list[float]) -> None:
         from rlfoundations.plots import learning_curve
 
+        assert self.run_dir is not None
         self.log.flush()
         save_modules(self.run_dir / MODEL_FILE, self.agent.modules())
         if returns:

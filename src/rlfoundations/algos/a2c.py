@@ -27,13 +27,13 @@ class A2C(OnPolicyAlgorithm[A2CSettings]):
 
     def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
         advantages, returns, _ = self.advantages(batch, self.s.gae_lambda)
-        obs, actions, advantages, returns = flat(batch, advantages, returns)
+        obs, actions, adv, ret = flat(batch, advantages, returns)
         if self.s.normalize_advantage:
-            advantages = normalize(advantages)
+            adv = normalize(adv)
         log_prob, entropy = self.policy.log_prob_entropy(obs, actions)
-        pg_loss = -(log_prob * advantages).mean()
+        pg_loss = -(log_prob * adv).mean()
         assert self.value is not None
-        value_loss = (self.value(obs) - returns).pow(2).mean()
+        value_loss = (self.value(obs) - ret).pow(2).mean()
         entropy = entropy.mean()
         loss = self.loss(pg_loss, value_loss, entropy)
         norm = self.step(loss)

@@ -113,7 +113,7 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
                  rng: np.random.Generator):
         self.s = s
         self.policy = policy_for(s, observation_space, action_space)
-        self.value = (value_for(self.policy, observation_space.shape[0], s.vf_hidden,
+        self.value = (value_for(self.policy, self.policy.obs_dim, s.vf_hidden,
                                 s.activation, getattr(s, "shared_trunk", False))
                       if self.uses_critic() else None)
         if s.ortho_init:

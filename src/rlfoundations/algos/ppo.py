@@ -53,7 +53,7 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         s = self.s
         assert self.value is not None
         advantages, returns, values = self.advantages(batch, s.gae_lambda)
-        obs, actions, advantages, returns, old_values = flat(batch, advantages, returns, values)
+        obs, actions, adv, ret, old_values = flat(batch, advantages, returns, values)
         with torch.no_grad():
             old_log_prob, _ = self.policy.log_prob_entropy(obs, actions)
         clip = s.clip_range * (budget_left if s.anneal_clip else 1.0)
@@ -70,11 +70,11 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
                 log_prob, entropy = self.policy.log_prob_entropy(o, actions[idx])
                 log_ratio = log_prob - old_log_prob[idx]
                 ratio = log_ratio.exp()
-                mb_advantages = advantages[idx]
+                mb_advantages = adv[idx]
                 if s.normalize_advantage:
                     mb_advantages = normalize(mb_advantages)
                 pg_loss = clipped_surrogate(ratio, mb_advantages, clip)
-                value_loss = clipped_value_loss(self.value(o), old_values[idx], returns[idx],
+                value_loss = clipped_value_loss(self.value(o), old_values[idx], ret[idx],
                                                 s.clip_range_vf)
                 entropy = entropy.mean()
                 loss = self.loss(pg_loss, value_loss, entropy)

@@ -43,8 +43,8 @@ class Reinforce(OnPolicyAlgorithm[ReinforceSettings]):
 
     def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
         s = self.s
-        _, returns, _ = self.advantages(batch, gae_lambda=1.0)  # G_t (bootstrapped if cut)
-        obs, actions, returns = flat(batch, returns)
+        _, G, _ = self.advantages(batch, gae_lambda=1.0)  # G_t (bootstrapped if cut)
+        obs, actions, returns = flat(batch, G)
         weights = returns  # G_t, or G_t - b with a baseline
         value_loss = None
         if s.baseline == "mean":

@@ -23,6 +23,7 @@ def main(argv: list[str], prog: str) -> int:
     summary = trainer.run()
     print(json.dumps(summary))
     run = trainer.run_dir
+    assert run is not None  # save is on
     if summary.get("interrupted"):
         console.print(f"interrupted; what was done is in {run}")
         return 130

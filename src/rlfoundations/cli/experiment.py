@@ -104,6 +104,7 @@ def _tabular_probe(s: ProbeSettings) -> int:
     from rlfoundations.mdp.examples import load_mdp
     from rlfoundations.mdp.gradient import estimator_report
 
+    assert s.mdp is not None
     mdp = load_mdp(s.mdp)
     if s.gamma is not None:
         mdp = mdp.with_gamma(s.gamma)

@@ -141,7 +141,7 @@ def _policy_text(model, pi_row: np.ndarray) -> str:
     best = np.flatnonzero(pi_row >= pi_row.max() - 1e-12)
     if np.isclose(pi_row.max(), 1.0):
         return _action_symbol(model, int(best[0]))
-    return " ".join(f"{_action_symbol(model, a)}:{pi_row[a]:.2f}" for a in
+    return " ".join(f"{_action_symbol(model, int(a))}:{pi_row[a]:.2f}" for a in
                     np.flatnonzero(pi_row > 0))
 
 

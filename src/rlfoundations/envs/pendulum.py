@@ -95,6 +95,15 @@ class PendulumVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float3
         "render_modes": [],
         "autoreset_mode": AutoresetMode.NEXT_STEP,
     }
+    max_episode_steps: int
+    max_speed: int
+    max_torque: float
+    dt: float
+    _gravity_coef: float
+    _torque_coef: float
+    steps: np.ndarray
+    _autoreset: np.ndarray
+    _default_high: np.ndarray
 
     def __init__(
         self,
@@ -102,7 +111,7 @@ class PendulumVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float3
         max_episode_steps: int = 200,
         render_mode: str | None = None,
         g: float = 10.0,
-    ):
+    ) -> None:
         if not isinstance(num_envs, numbers.Integral) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if not isinstance(max_episode_steps, numbers.Integral) or max_episode_steps < 1:
@@ -152,6 +161,7 @@ class PendulumVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float3
         """(N, 2) float64 copy of (th, thdot) per env."""
         if self.th is None:
             raise ResetNeeded("PendulumVectorEnv has no state before reset() is called")
+        assert self.thdot is not None
         return np.stack((self.th, self.thdot), axis=1)
 
     def _draw_start_states(
@@ -188,7 +198,7 @@ class PendulumVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float3
         """
         if seed is None:
             seeds: list[int | None] = [None] * self.num_envs
-        elif isinstance(seed, numbers.Integral):
+        elif isinstance(seed, int | np.integer):
             seed = int(seed)
             super().reset(seed=seed)
             seeds = [seed + i for i in range(self.num_envs)]
@@ -240,12 +250,12 @@ class PendulumVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float3
                 f"actions must have shape (num_envs, 1) = ({self.num_envs}, 1), "
                 f"got {actions.shape}"
             )
-        th, thdot = self.th, self.thdot
+        th, thdot, sin_th = self.th, self.thdot, self._sin_th
+        assert thdot is not None and sin_th is not None  # set with th by reset()
         u = np.clip(actions[:, 0], -self.max_torque, self.max_torque)
 
         costs = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * (u**2)
         # sin(th) was computed for the last observation; same array, same ufunc, same bits.
-        sin_th = self._sin_th
         newthdot = thdot + (self._gravity_coef * sin_th + self._torque_coef * u) * self.dt
         newthdot = np.clip(newthdot, -self.max_speed, self.max_speed)
         newth = th + newthdot * self.dt
@@ -272,6 +282,7 @@ class PendulumVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float3
 
     def _observations(self) -> npt.NDArray[np.float32]:
         """(N, 3) float32: (cos th, sin th, thdot), each computed in float64 then cast."""
+        assert self.th is not None and self.thdot is not None
         self._sin_th = np.sin(self.th)
         obs = np.empty((self.num_envs, 3), dtype=np.float32)
         obs[:, 0] = np.cos(self.th)

@@ -30,7 +30,8 @@ class SerialVectorEnv(VectorEnv):
         self.render_mode = first.render_mode
         self.spec = first.spec
         n = self.num_envs
-        self._obs = np.zeros((n, *first.observation_space.shape), first.observation_space.dtype)
+        self._obs = np.zeros((n, *(first.observation_space.shape or ())),
+                             first.observation_space.dtype)
         self._rewards = np.zeros(n)
         self._terminated = np.zeros(n, dtype=bool)
         self._truncated = np.zeros(n, dtype=bool)

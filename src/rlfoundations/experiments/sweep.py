@@ -12,7 +12,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +32,7 @@ class Job:
         return {**self.settings, "seed": self.seed, "run_dir": self.run_dir, "quiet": True}
 
 
-def grid(axes: dict[str, Iterable]) -> list[dict]:
+def grid(axes: Mapping[str, Iterable]) -> list[dict]:
     """The cartesian product of the axes: {"lr": [1, 2], "gamma": [.9]} -> 2 dicts."""
     keys = list(axes)
     return [dict(zip(keys, values, strict=True))

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from scipy import stats as sps
@@ -82,7 +82,7 @@ def run(s: VarianceSettings, progress: bool = True) -> dict:
         curves[arm] = np.array(rows)
         final[arm] = curves[arm][:, -s.last:].mean(1)
         auc[arm] = curves[arm].mean(1)
-    result = {"settings": vars(s), "arms": {}}
+    result: dict[str, Any] = {"settings": vars(s), "arms": {}}
     for arm in ARMS:
         result["arms"][arm] = {"final": stats.summarize(final[arm]).as_dict(),
                                "auc": stats.summarize(auc[arm]).as_dict(),

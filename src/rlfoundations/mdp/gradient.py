@@ -132,7 +132,8 @@ def sampled_gradients(mdp: TabularMDP, theta, episodes: int, horizon: int,
         nxt, ended = successor(s * A + a, rng)
         s = np.where(alive, nxt, s)
         alive = alive & ~mdp.terminal[s] & ~ended
-    states, actions, rewards, valid = (x[:horizon] for x in (states, actions, rewards, valid))
+    states, actions = states[:horizon], actions[:horizon]
+    rewards, valid = rewards[:horizon], valid[:horizon]
     G = discounted_cumsum(rewards, gamma)  # each column: one episode from t = 0, then zeros
     if weighting == "baseline":
         G = G - policy_evaluation(mdp, pi, method="exact").V[states]

@@ -120,8 +120,8 @@ class SweepOperator:
         """Build the column-blocked layout now (no-op if V already fits in L2)."""
         self._auto = False
         if self.nblocks_wanted > 1 and self.nblocks == 1:
-            arrays = _column_blocks(self._P, self._width, self.nblocks_wanted)
-            self._set_arrays(*arrays, self._width, self.nblocks_wanted)
+            indptr, indices, data = _column_blocks(self._P, self._width, self.nblocks_wanted)
+            self._set_arrays(indptr, indices, data, self._width, self.nblocks_wanted)
 
     def bytes_per_matvec(self) -> int:
         """Bytes a mat-vec must move at least: P's data and indices, row pointers, x, y."""
@@ -158,7 +158,7 @@ class SweepOperator:
             self.block()
         if out is None:
             out = np.empty(n)
-        if self.nblocks > 1:
+        if self._xpad is not None:  # column blocks: x padded to nblocks * width
             self._xpad[:S] = x
             x = self._xpad
         else:

@@ -430,8 +430,7 @@ def _check_names(names: Sequence[str] | None, n: int, field: str, what: str):
     if len(names) != n:
         raise ValueError(f"{field} has {len(names)} entries; expected {what}={n}")
     if len(set(names)) != n:
-        seen: set[str] = set()
-        dup = next(x for x in names if x in seen or seen.add(x))
+        dup = next(x for i, x in enumerate(names) if x in names[:i])
         raise ValueError(f"{field} must be unique; {dup!r} appears more than once")
     return names
 

@@ -293,7 +293,7 @@ def _iterate_policy(mdp, P_pi, R_pi, tol, max_iter, inplace, iterations, trace):
     """V_{k+1} = R_pi + gamma P_pi V_k (Jacobi), or Gauss-Seidel sweeps (``inplace``)."""
     gamma, S = mdp.gamma, mdp.S
     V = np.zeros(S)
-    traj = [V.copy()] if trace else None
+    traj: list[np.ndarray] = [V.copy()] if trace else []
     span = _span_ok(mdp) and not inplace and iterations is None
     if inplace:  # (I - gamma L) V' = R_pi + gamma U V, L/U: the strictly lower/upper parts
         lower = sp.csr_matrix(sp.tril(P_pi, k=-1, format="csr") * (-gamma)
@@ -400,7 +400,7 @@ def value_iteration(
     V[mdp.terminal] = 0.0
     span = extrapolate and _span_ok(mdp) and iterations is None
     Q, TV = np.empty((S, A)), np.empty(S)  # buffers, reused by every sweep
-    traj = [V.copy()] if trace else None
+    traj: list[np.ndarray] = [V.copy()] if trace else []
     stop, k, Q_at_V = Stop(False, False, 0.0, np.inf), 0, None
     operator(mdp)
     for step in range(1, (iterations if iterations is not None else max_iter) + 1):
@@ -497,7 +497,7 @@ def modified_policy_iteration(
         _check_episodic(mdp)
     span = _span_ok(mdp)
     V = np.zeros(S)
-    traj = [V.copy()] if trace else None
+    traj: list[np.ndarray] = [V.copy()] if trace else []
     stop, k = Stop(False, False, 0.0, np.inf), 0
     for step in range(1, max_iter + 1):  # a loop over outer steps, each vectorized
         k = step
