@@ -4,8 +4,10 @@ Two halves that meet in the middle:
 
 * ``rlfoundations.mdp``: tabular MDPs (S, A, P, R, gamma), Bellman equations, policy
   evaluation, value iteration and policy iteration, solved exactly.
-* ``rlfoundations.train``: policy-gradient methods (REINFORCE, A2C, PPO) on Gymnasium
-  environments, with run directories, evaluation and plots.
+* ``rlfoundations.train``: policy-gradient methods on Gymnasium environments, with run
+  directories, evaluation and plots. One on-policy path (``rlfoundations.algos.base``):
+  REINFORCE, A2C and PPO differ only in their loss and update schedule; their settings
+  (``rlfoundations.settings``) import no torch.
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -16,8 +18,9 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0"
 
 
-def train(algo: str = "reinforce", **settings):
-    """Train ``algo`` ("reinforce", "a2c" or "ppo") and return its summary dict.
+def train(algo="reinforce", **settings):
+    """Train ``algo`` ("reinforce", "a2c" or "ppo", or a settings object such as
+    ``PPOSettings(...)``) and return its summary dict.
 
     Mirrors ``rlf train ALGO``: keyword arguments are the command's settings, e.g.
     ``train("reinforce", env="CartPole-v1", seed=0, episodes=200)``.
