@@ -115,11 +115,19 @@ def test_sigint_leaves_complete_files(tmp_path):
          "--run-dir", str(run), "--quiet", "--eval-every", "0"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     deadline = time.time() + 60
-    while not (run / "progress.csv").exists() and time.time() < deadline:
-        time.sleep(0.2)
-    assert (run / "progress.csv").exists(), "no progress written within 60 s"
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+
+    def rows() -> int:  # data rows of progress.csv (the initial checkpoint writes a header)
+        path = run / "progress.csv"
+        return len(path.read_text().splitlines()) - 1 if path.exists() else 0
+
+    try:
+        while rows() < 1 and time.time() < deadline:
+            time.sleep(0.2)
+        assert rows() >= 1, "no progress written within 60 s"
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:  # never leave a 100000-episode run behind, whatever failed above
+        proc.kill()
     assert proc.returncode == 130, err.decode()
     summary = json.loads(out.decode().strip().splitlines()[-1])
     assert summary["interrupted"] is True and summary["episodes"] > 0

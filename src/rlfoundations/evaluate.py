@@ -64,6 +64,8 @@ def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
 
 def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
     """The trained policy of a run directory and its config (nothing is unpickled)."""
+    import torch
+
     from rlfoundations.nn import policy_for
     from rlfoundations.runs import MODEL_FILE, load_modules, read_json
 
@@ -77,4 +79,7 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
     policy = policy_for(config, envs.single_observation_space, envs.single_action_space)
     envs.close()
     load_modules(run_dir / MODEL_FILE, {"policy": policy})
+    if not all(bool(torch.isfinite(p).all()) for p in policy.parameters()):
+        raise ValueError(f"{run_dir / MODEL_FILE}: the policy has non-finite weights (NaN or "
+                         "inf): the run diverged; retrain with a smaller lr")
     return policy, config

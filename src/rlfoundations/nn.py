@@ -251,6 +251,16 @@ class Actor:
         """The logits (Categorical) or the mean (Gaussian): (N, n_out)."""
         raise NotImplementedError
 
+    def rng_state(self) -> tuple[dict, np.ndarray | None]:
+        """(the Generator's state and position in the noise block, the block): what the
+        next actions depend on besides the parameters, for checkpoints."""
+        return {"rng": self.rng.bit_generator.state, "k": self._k}, self._block
+
+    def set_rng_state(self, state: dict, block: np.ndarray | None) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        self._k = int(state["k"])
+        self._block = None if block is None else np.array(block, dtype=np.float32)
+
     def _noise(self, shape: tuple[int, ...]) -> np.ndarray:
         """Standard Gumbel (discrete) or normal (Gaussian) noise of ``shape``, drawn from
         ``rng`` in blocks of ``NOISE_BLOCK`` steps: one numpy call per block, not per step."""

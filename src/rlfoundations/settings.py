@@ -108,7 +108,16 @@ class TrainSettings:
     runs_root: str = "runs"
     """Parent folder of the default run directory."""
     save: bool = True
-    """Write the run directory (config, progress, model, plot)."""
+    """Write the run directory (config, progress, model, checkpoint, plot)."""
+    overwrite: bool = False
+    """Replace an existing run directory (default: refuse it; `rlf train --resume` continues
+    one)."""
+    checkpoint_every_s: NonNegative = 60.0
+    """Write a checkpoint every this many seconds (0: only at the start and the end)."""
+    checkpoint_every: NonNegativeInt = 0
+    """Also write a checkpoint every this many updates (0: by time only)."""
+    tensorboard: bool = False
+    """Also log to RUN_DIR/tensorboard (needs the tensorboard extra)."""
     quiet: bool = False
     """No progress bar."""
     torch_threads: Count = 1

@@ -11,26 +11,41 @@ file writes are excluded, so "time to solve" measures learning, not bookkeeping.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import math
+import signal
 import sys
+import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from rlfoundations import __version__
+from rlfoundations import __version__, checkpoint
 from rlfoundations.algos import ALGORITHMS, Algorithm
-from rlfoundations.envs import check_env_id, make_env
+from rlfoundations.checkpoint import CHECKPOINT_FILE
+from rlfoundations.envs import check_env_id, make_env, rng_states, set_rng_states
 from rlfoundations.evaluate import Evaluator
 from rlfoundations.rollout import Collector
-from rlfoundations.runs import MODEL_FILE, ProgressLog, clean_json, save_modules, write_json
+from rlfoundations.runs import (
+    MODEL_FILE,
+    ProgressLog,
+    clean_json,
+    read_json,
+    read_progress,
+    save_modules,
+    write_json,
+)
 from rlfoundations.settings import (
     DEFAULT_TARGETS,
     TrainSettings,
     check,
     make_settings,
     settings_class,
+    validate,
 )
 
 EPISODE_COLUMNS = ["kind", "env_steps", "wall_s", "episode", "return", "length"]
@@ -69,15 +84,39 @@ def default_run_dir(algo: str, s: TrainSettings) -> Path:
     return path
 
 
-class Trainer:
-    """One run of the algorithm that ``settings`` belong to (their class names it)."""
+RUN_FILES = ("config.json", "progress.csv", "summary.json", MODEL_FILE, CHECKPOINT_FILE,
+             "learning_curve.png", "episode.gif")
 
-    def __init__(self, settings: TrainSettings):
+
+@dataclass
+class RunState:
+    """The trainer's own bookkeeping (saved in checkpoints)."""
+
+    updates: int = 0
+    env_steps: int = 0  # of the batches fully processed (logged)
+    train_s: float = 0.0
+    next_eval: int | None = None
+    evaluated_at: int | None = None
+    solved_at: tuple[int, float] | None = None
+    last_eval: tuple[float, float] = (float("nan"), float("nan"))
+    checkpoint_at: int = 0  # env_steps of the last checkpoint
+    diverged_at: int | None = None
+    returns: list[float] = field(default_factory=list)
+
+
+class Trainer:
+    """One run of the algorithm that ``settings`` belong to (their class names it).
+
+    ``resume=True`` continues the run in ``settings.run_dir`` from its checkpoint.
+    """
+
+    def __init__(self, settings: TrainSettings, resume: bool = False):
         s = self.s = check(settings)
         algo = self.algo_name = s.algo
         torch.set_num_threads(s.torch_threads)
         torch.manual_seed(s.seed)
         self.target = target_for(s.env, s.target)
+        self.run_dir = self._prepare_run_dir(resume)
         self.envs = make_env(s.env, s.num_envs)
         rng = np.random.default_rng(s.seed)
         self.agent: Algorithm = ALGORITHMS[algo](
@@ -85,106 +124,274 @@ class Trainer:
         spec = check_env_id(s.env)
         self.collector = Collector(self.envs, self.agent.actor, s.seed,
                                    spec.max_episode_steps or 100_000)
-        self.run_dir = None
-        if s.save:
-            self.run_dir = Path(s.run_dir) if s.run_dir else default_run_dir(algo, s)
-            self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.evaluator = Evaluator(self.agent.policy, s.env, s.eval_episodes, s.seed + 10_000)
+        columns = EPISODE_COLUMNS + ["update", *self.agent.metrics] + EVAL_COLUMNS
+        self.log = ProgressLog(self.run_dir / "progress.csv" if self.run_dir else None, columns)
+        self.state = RunState(next_eval=s.eval_every or None)
+        self._last_good: dict[str, torch.Tensor] | None = None
+        self.tensorboard = _tensorboard(self.run_dir) if s.tensorboard and self.run_dir else None
+        if resume:
+            self._restore()
+        elif self.run_dir is not None:
             write_json(self.run_dir / "config.json",
                        {"algo": algo, **dataclasses.asdict(s), "target": self.target,
                         "versions": versions()})
-        columns = EPISODE_COLUMNS + ["update", *self.agent.metrics] + EVAL_COLUMNS
-        self.log = ProgressLog(self.run_dir / "progress.csv" if self.run_dir else None, columns)
+
+    # ------------------------------------------------------------------ run directory
+    def _prepare_run_dir(self, resume: bool) -> Path | None:
+        s = self.s
+        if not s.save:
+            if resume:
+                raise ValueError("resume needs save=True: the run directory is what resumes")
+            return None
+        run_dir = Path(s.run_dir) if s.run_dir else default_run_dir(s.algo, s)
+        if run_dir.exists() and not run_dir.is_dir():
+            raise NotADirectoryError(f"run directory {run_dir} is a file, not a directory")
+        ours = [f for f in RUN_FILES if (run_dir / f).exists()]
+        if resume:
+            if not (run_dir / CHECKPOINT_FILE).is_file():
+                raise FileNotFoundError(f"{run_dir / CHECKPOINT_FILE} not found: the run has "
+                                        "no checkpoint to resume from")
+        elif ours and not s.overwrite:
+            raise ValueError(f"run directory {run_dir} already holds a run; continue it with "
+                             f"`rlf train --resume {run_dir}`, replace it with --overwrite, or "
+                             "choose another --run-dir")
+        elif ours:  # overwrite: remove the old run's files (only ours), so runs never mix
+            for f in ours:
+                (run_dir / f).unlink()
+        run_dir.mkdir(parents=True, exist_ok=True)
+        return run_dir
+
+    # ------------------------------------------------------------------ checkpoints
+    def _checkpoint(self) -> None:
+        """Write run_dir/checkpoint.safetensors: everything the run needs to continue."""
+        self._last_good = {k: v.detach().clone() for name, m in self.agent.modules().items()
+                           for k, v in ((f"{name}.{k}", v)
+                                        for k, v in m.state_dict().items())}
+        self.state.checkpoint_at = self.state.env_steps
+        if self.run_dir is None:
+            return
+        self.log.flush()
+        tensors, agent_state = self.agent.state_for_checkpoint()
+        tensors["rng.torch"] = torch.get_rng_state()
+        tensors["returns"] = torch.tensor(self.state.returns, dtype=torch.float64)
+        run = dataclasses.asdict(self.state)
+        run.pop("returns")
+        state = {"agent": agent_state, "run": run, "progress_rows": len(self.log.rows),
+                 "envs": rng_states(self.envs), "collector_seed": self.collector.seed,
+                 "eval_envs": rng_states(self.evaluator.envs),
+                 "eval_seed": self.evaluator.collector.seed}
+        checkpoint.save(self.run_dir / CHECKPOINT_FILE, tensors, clean_json(state))
+
+    def _restore(self) -> None:
+        assert self.run_dir is not None
+        tensors, state = checkpoint.load(self.run_dir / CHECKPOINT_FILE)
+        try:
+            self.agent.load_checkpoint(tensors, state["agent"])
+        except (RuntimeError, KeyError) as exc:
+            raise ValueError(f"{self.run_dir / CHECKPOINT_FILE} does not match the settings "
+                             f"in config.json ({str(exc).splitlines()[0]})") from None
+        torch.set_rng_state(tensors["rng.torch"])
+        set_rng_states(self.envs, state["envs"])
+        self.collector.seed = state["collector_seed"]
+        set_rng_states(self.evaluator.envs, state["eval_envs"])
+        self.evaluator.collector.seed = state["eval_seed"]
+        run = state["run"]
+        for key in ("solved_at", "last_eval"):
+            if run[key] is not None:
+                run[key] = tuple(float("nan") if x is None else x for x in run[key])
+        self.state = RunState(**run, returns=tensors["returns"].tolist())
+        rows = read_progress(self.run_dir) if (self.run_dir / "progress.csv").is_file() else []
+        # the file may hold rows written after the checkpoint: they are done again
+        self.log.rows = rows[:state["progress_rows"]]
+        self._last_good = {k: v for k, v in tensors.items()
+                           if k.split(".", 1)[0] in self.agent.modules()}
+
+    # ------------------------------------------------------------------ the loop
+    def _evaluate(self) -> None:
+        st, agent = self.state, self.agent
+        st.evaluated_at = agent.env_steps
+        r = self.evaluator()
+        st.last_eval = (float(r.mean()), float(r.std()))
+        self.log.add(kind="eval", env_steps=agent.env_steps, wall_s=st.train_s,
+                     eval_mean=st.last_eval[0], eval_std=st.last_eval[1],
+                     episode=agent.episodes)  # for eval rows: the episodes done so far
+        if self.tensorboard is not None:
+            self.tensorboard.add_scalar("eval/mean_return", st.last_eval[0], agent.env_steps)
+        if self.target is not None and st.last_eval[0] >= self.target and st.solved_at is None:
+            st.solved_at = (agent.env_steps, st.train_s)
+
+    def _finite(self, metrics: dict[str, float]) -> bool:
+        """A non-finite loss, gradient norm or parameter means the run diverged."""
+        if not (math.isfinite(metrics.get("loss", 0.0))
+                and math.isfinite(metrics.get("grad_norm", 0.0))):
+            return False
+        return all(bool(torch.isfinite(p).all()) for m in self.agent.modules().values()
+                   for p in m.parameters())
 
     def run(self) -> dict:
-        s, agent = self.s, self.agent
-        evaluator = Evaluator(agent.policy, s.env, s.eval_episodes, s.seed + 10_000)
-        updates = env_steps = 0  # env_steps: of the batches fully processed (logged)
-        train_s = 0.0
-        next_eval = s.eval_every if s.eval_every else None
-        solved_at: tuple[int | None, float | None] = (None, None)
-        last_eval = (float("nan"), float("nan"))
-        returns: list[float] = []
-        last_flush = time.perf_counter()
+        s, agent, st = self.s, self.agent, self.state
+        last_flush = last_checkpoint = time.perf_counter()
         interrupted = False
         progress = _Progress(f"{self.algo_name} {s.env}", agent.budget()[0], quiet=s.quiet)
-
-        evaluated_at = None
-
-        def evaluate() -> None:
-            nonlocal last_eval, solved_at, evaluated_at
-            env_steps = agent.env_steps
-            evaluated_at = env_steps
-            r = evaluator()
-            last_eval = (float(r.mean()), float(r.std()))
-            self.log.add(kind="eval", env_steps=env_steps, wall_s=train_s,
-                         eval_mean=last_eval[0], eval_std=last_eval[1],
-                         episodes_so_far=agent.episodes)
-            if self.target is not None and last_eval[0] >= self.target and solved_at[0] is None:
-                solved_at = (env_steps, train_s)
-
         try:
+            if self._last_good is None:
+                self._checkpoint()  # the initial state: a good model to fall back to
             while not agent.finished():
                 t0 = time.perf_counter()
                 start = agent.env_steps
                 batch = agent.collect(self.collector)
                 # a batch of nothing but autoreset steps has nothing to learn from
                 metrics = agent.update(batch) if batch.num_steps else None
-                train_s += time.perf_counter() - t0
+                st.train_s += time.perf_counter() - t0
                 for r, n, end in zip(batch.episode_returns, batch.episode_lengths,
                                      batch.episode_end_steps, strict=True):
-                    returns.append(r)
-                    self.log.add(kind="episode", env_steps=start + end, wall_s=train_s,
-                                 episode=len(returns), length=n, **{"return": r})
-                env_steps = agent.env_steps
+                    st.returns.append(r)
+                    self.log.add(kind="episode", env_steps=start + end, wall_s=st.train_s,
+                                 episode=len(st.returns), length=n, **{"return": r})
+                    if self.tensorboard is not None:
+                        self.tensorboard.add_scalar("charts/episodic_return", r, start + end)
+                        self.tensorboard.add_scalar("charts/episodic_length", n, start + end)
+                st.env_steps = agent.env_steps
                 if metrics is not None:
-                    updates += 1
-                    self.log.add(kind="update", env_steps=env_steps, wall_s=train_s,
-                                 update=updates, **metrics)
-                if next_eval is not None and env_steps >= next_eval:
-                    next_eval += s.eval_every * (1 + (env_steps - next_eval) // s.eval_every)
-                    evaluate()
-                    if s.stop_when_solved and solved_at[0] is not None:
+                    st.updates += 1
+                    self.log.add(kind="update", env_steps=st.env_steps, wall_s=st.train_s,
+                                 update=st.updates, **metrics)
+                    if self.tensorboard is not None:
+                        _log_update(self.tensorboard, metrics, st)
+                    if not self._finite(metrics):
+                        st.diverged_at = st.env_steps
                         break
-                progress.update(agent.budget()[1:], env_steps, train_s, returns, last_eval[0])
-                if self.run_dir and (updates == 1
-                                     or time.perf_counter() - last_flush > FLUSH_EVERY_S):
+                if st.next_eval is not None and st.env_steps >= st.next_eval:
+                    st.next_eval += s.eval_every * (1 + (st.env_steps - st.next_eval)
+                                                    // s.eval_every)
+                    self._evaluate()
+                    if s.stop_when_solved and st.solved_at is not None:
+                        break
+                progress.update(agent.budget()[1:], st.env_steps, st.train_s, st.returns,
+                                st.last_eval[0])
+                now = time.perf_counter()
+                if ((s.checkpoint_every and st.updates % s.checkpoint_every == 0)
+                        or (s.checkpoint_every_s and now - last_checkpoint
+                            > s.checkpoint_every_s)):
+                    self._checkpoint()
+                    last_checkpoint = last_flush = time.perf_counter()
+                elif self.run_dir and (st.updates == 1 or now - last_flush > FLUSH_EVERY_S):
                     self.log.flush()
                     last_flush = time.perf_counter()
-            if evaluated_at != agent.env_steps:
-                evaluate()  # the final evaluation
+            if st.diverged_at is None and st.evaluated_at != agent.env_steps:
+                self._evaluate()  # the final evaluation
         except KeyboardInterrupt:
             interrupted = True
+        except Exception as exc:  # an env or a loss that raises: keep what was done, re-raise
+            progress.close()
+            with _sigint_deferred():
+                self._finish(False, error=f"{type(exc).__name__}: {exc}")
+            raise
         finally:
             progress.close()
-            evaluator.close()
+            self.evaluator.close()
             self.envs.close()
-        summary = {
-            "algo": self.algo_name, "env": s.env, "seed": s.seed, "episodes": len(returns),
-            "env_steps": env_steps, "train_wall_s": round(train_s, 4),
-            "solved": solved_at[0] is not None, "solved_at_env_steps": solved_at[0],
-            "solved_at_train_wall_s": None if solved_at[1] is None else round(solved_at[1], 4),
-            "final_eval_mean": last_eval[0], "final_eval_std": last_eval[1],
+        with _sigint_deferred() as hits:
+            summary = self._finish(interrupted)
+        if hits:
+            summary["interrupted"] = True
+            if self.run_dir:
+                write_json(self.run_dir / "summary.json", summary)
+        elif self.run_dir:
+            self._plot()
+        return clean_json(summary)
+
+    def _finish(self, interrupted: bool, error: str | None = None) -> dict:
+        """Save in the order that keeps the most: the log, the model, the checkpoint, then
+        the summary (the plot comes after, and may fail without losing any of them)."""
+        st, s = self.state, self.s
+        summary: dict = {
+            "algo": self.algo_name, "env": s.env, "seed": s.seed, "episodes": len(st.returns),
+            "env_steps": st.env_steps, "train_wall_s": round(st.train_s, 4),
+            "solved": st.solved_at is not None,
+            "solved_at_env_steps": None if st.solved_at is None else st.solved_at[0],
+            "solved_at_train_wall_s": None if st.solved_at is None else round(st.solved_at[1], 4),
+            "final_eval_mean": st.last_eval[0], "final_eval_std": st.last_eval[1],
         }
         if interrupted:
             summary["interrupted"] = True
+        if error is not None:
+            summary["error"] = error
+        if st.diverged_at is not None:
+            # the model to keep is the last good checkpoint, not the non-finite one
+            assert self._last_good is not None
+            for name, m in self.agent.modules().items():
+                prefix = f"{name}."
+                m.load_state_dict({k[len(prefix):]: v for k, v in self._last_good.items()
+                                   if k.startswith(prefix)})
+            summary |= {"diverged": True, "diverged_at_env_steps": st.diverged_at,
+                        "model_from_env_steps": st.checkpoint_at}
         if self.run_dir:
             summary["run_dir"] = str(self.run_dir)
-            self._save(returns)
+            self.log.flush()
+            save_modules(self.run_dir / MODEL_FILE, self.agent.modules())
+            if st.diverged_at is None and error is None:
+                self._checkpoint()
             write_json(self.run_dir / "summary.json", summary)
-        return clean_json(summary)
+        if self.tensorboard is not None:
+            self.tensorboard.close()
+        return summary
 
-    def _save(self, returns: list[float]) -> None:
-        from rlfoundations.plots import learning_curve
+    def _plot(self) -> None:
+        """learning_curve.png; a failure here (a full disk, Ctrl-C) costs only the plot."""
+        if not self.state.returns:
+            return
+        try:
+            from rlfoundations.plots import learning_curve
 
-        assert self.run_dir is not None
-        self.log.flush()
-        save_modules(self.run_dir / MODEL_FILE, self.agent.modules())
-        if returns:
-            evals = [(r["episodes_so_far"], r["eval_mean"]) for r in self.log.rows
+            assert self.run_dir is not None
+            evals = [(r["episode"], r["eval_mean"]) for r in self.log.rows
                      if r["kind"] == "eval"]
-            learning_curve(returns, self.run_dir / "learning_curve.png",
+            learning_curve(self.state.returns, self.run_dir / "learning_curve.png",
                            title=f"{self.algo_name} on {self.s.env} (seed {self.s.seed})",
                            target=self.target, evals=evals)
+        except (Exception, KeyboardInterrupt) as exc:
+            print(f"rlf: warning: learning_curve.png not written ({exc or type(exc).__name__})",
+                  file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Hold Ctrl-C while the run's files are saved; the list says whether one came."""
+    hits: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield hits
+        return
+    old = signal.signal(signal.SIGINT, lambda *_: hits.append(1))
+    try:
+        yield hits
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+TENSORBOARD_KEYS = {  # the names CleanRL's scripts log (Stable-Baselines3 users know them too)
+    "loss": "losses/loss", "pg_loss": "losses/policy_loss", "value_loss": "losses/value_loss",
+    "entropy": "losses/entropy", "approx_kl": "losses/approx_kl",
+    "clip_fraction": "losses/clipfrac", "explained_variance": "losses/explained_variance",
+    "grad_norm": "losses/grad_norm", "lr": "charts/learning_rate",
+    "clip_range": "charts/clip_range", "epochs_run": "charts/epochs_run"}
+
+
+def _tensorboard(run_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise ValueError("--tensorboard needs TensorBoard: pip install "
+                         "'rlfoundations[tensorboard]'") from None
+    return SummaryWriter(str(run_dir / "tensorboard"))
+
+
+def _log_update(writer, metrics: dict[str, float], st: RunState) -> None:
+    for key, value in metrics.items():
+        if key in TENSORBOARD_KEYS and math.isfinite(value):
+            writer.add_scalar(TENSORBOARD_KEYS[key], value, st.env_steps)
+    writer.add_scalar("charts/SPS", st.env_steps / max(st.train_s, 1e-9), st.env_steps)
 
 
 class _Progress:
@@ -240,3 +447,20 @@ def train(algo: str | TrainSettings = "reinforce", **overrides) -> dict:
                             "dataclasses.replace(settings, ...) or train('ppo', env=...)")
         return Trainer(algo).run()
     return Trainer(settings_for(algo, **overrides)).run()
+
+
+def resume(run_dir: str | Path, quiet: bool = False) -> dict:
+    """Continue the run in ``run_dir`` from its checkpoint to its own budget; the summary.
+
+    The settings are the run's config.json. The run directory ends as an uninterrupted run
+    would leave it (rlfoundations.checkpoint says when that is exact)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise NotADirectoryError(f"{run_dir} is not a run directory")
+    config = read_json(run_dir / "config.json")
+    cls = settings_class(str(config.get("algo")))
+    names = {f.name for f in dataclasses.fields(cls)}
+    values = {k: v for k, v in config.items() if k in names}
+    values |= {"run_dir": str(run_dir), "save": True, "quiet": quiet, "overwrite": False}
+    settings = validate(cls, values, where=str(run_dir / "config.json"))
+    return Trainer(settings, resume=True).run()

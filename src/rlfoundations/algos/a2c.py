@@ -15,7 +15,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 from rlfoundations.advantages import normalize
-from rlfoundations.algos.base import OnPolicyAlgorithm, flat
+from rlfoundations.algos.base import OnPolicyAlgorithm, explained_variance, flat
 from rlfoundations.rollout import Batch
 from rlfoundations.settings import A2CSettings
 
@@ -23,10 +23,11 @@ from rlfoundations.settings import A2CSettings
 class A2C(OnPolicyAlgorithm[A2CSettings]):
     name: ClassVar[str] = "a2c"
     collection = "steps"
-    metrics = ("loss", "pg_loss", "value_loss", "entropy", "grad_norm", "lr")
+    metrics = ("loss", "pg_loss", "value_loss", "entropy", "grad_norm", "lr",
+               "explained_variance")
 
     def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
-        advantages, returns, _ = self.advantages(batch, self.s.gae_lambda)
+        advantages, returns, values = self.advantages(batch, self.s.gae_lambda)
         obs, actions, adv, ret = flat(batch, advantages, returns)
         if self.s.normalize_advantage:
             adv = normalize(adv)
@@ -38,4 +39,6 @@ class A2C(OnPolicyAlgorithm[A2CSettings]):
         loss = self.loss(pg_loss, value_loss, entropy)
         norm = self.step(loss)
         return {"loss": loss.item(), "pg_loss": pg_loss.item(), "value_loss": value_loss.item(),
-                "entropy": entropy.item(), "grad_norm": norm}
+                "entropy": entropy.item(), "grad_norm": norm,
+                "explained_variance": explained_variance(values[batch.valid],
+                                                         returns[batch.valid])}

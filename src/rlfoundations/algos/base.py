@@ -68,6 +68,14 @@ class Algorithm(Protocol):
         """The networks to save, by name."""
         ...
 
+    def state_for_checkpoint(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Everything the algorithm needs to continue: (tensors, JSON-able state)."""
+        ...
+
+    def load_checkpoint(self, tensors: dict[str, torch.Tensor], state: dict[str, Any]) -> None:
+        """Restore what ``state_for_checkpoint`` returned."""
+        ...
+
 
 def adam(groups: list[dict[str, Any]]) -> torch.optim.Adam:
     """Adam, fused where this torch build offers it on the CPU (about 3x cheaper a step)."""
@@ -92,6 +100,13 @@ def flat(batch: Batch, *arrays: np.ndarray) -> list[torch.Tensor]:
            torch.from_numpy(np.ascontiguousarray(batch.actions[valid]))]
     out += [torch.from_numpy(np.ascontiguousarray(a[valid], dtype=np.float32)) for a in arrays]
     return out
+
+
+def explained_variance(values: np.ndarray, returns: np.ndarray) -> float:
+    """1 - Var(R - V) / Var(R): how much of the returns' variance the critic explains (1 is
+    perfect, 0 is no better than a constant, below 0 worse); NaN when Var(R) = 0."""
+    var = float(np.var(returns))
+    return float("nan") if var == 0.0 else 1.0 - float(np.var(returns - values)) / var
 
 
 @torch.no_grad()
@@ -203,6 +218,48 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         if self.s.ent_coef:
             loss = loss - self.s.ent_coef * entropy
         return loss
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_for_checkpoint(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """(tensors, JSON-able state): networks, optimizer, shuffler, counters, actor."""
+        tensors = {f"{name}.{k}": v for name, m in self.modules().items()
+                   for k, v in m.state_dict().items()}
+        opt = self.optimizer.state_dict()
+        for idx, per_param in opt["state"].items():
+            for key, value in per_param.items():
+                tensors[f"optim.{idx}.{key}"] = torch.as_tensor(value)
+        if self.generator is not None:
+            tensors["rng.minibatch"] = self.generator.get_state()
+        actor_state, block = self.actor.rng_state()
+        if block is not None:
+            tensors["actor.noise_block"] = torch.from_numpy(block)
+        groups = [{k: list(v) if isinstance(v, tuple) else v for k, v in g.items()}
+                  for g in opt["param_groups"]]
+        state = {"optimizer_groups": groups, "env_steps": self.env_steps,
+                 "episodes": self.episodes, "used_before_batch": self._used_before_batch,
+                 "actor": actor_state}
+        return tensors, state
+
+    def load_checkpoint(self, tensors: dict[str, torch.Tensor], state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_for_checkpoint` captured."""
+        for name, m in self.modules().items():
+            prefix = f"{name}."
+            m.load_state_dict({k[len(prefix):]: v for k, v in tensors.items()
+                               if k.startswith(prefix)}, strict=True)
+        per_param: dict[int, dict[str, torch.Tensor]] = {}
+        for key, value in tensors.items():
+            if key.startswith("optim."):
+                _, idx, name = key.split(".", 2)
+                per_param.setdefault(int(idx), {})[name] = value
+        groups = [{k: tuple(v) if k == "betas" else v for k, v in g.items()}
+                  for g in state["optimizer_groups"]]
+        self.optimizer.load_state_dict({"state": per_param, "param_groups": groups})
+        if self.generator is not None:
+            self.generator.set_state(tensors["rng.minibatch"])
+        block = tensors.get("actor.noise_block")
+        self.actor.set_rng_state(state["actor"], None if block is None else block.numpy())
+        self.env_steps, self.episodes = int(state["env_steps"]), int(state["episodes"])
+        self._used_before_batch = int(state["used_before_batch"])
 
     def step(self, loss: torch.Tensor) -> float:
         """One optimizer step on ``loss``; the gradient norm before clipping."""

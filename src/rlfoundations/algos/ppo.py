@@ -21,7 +21,7 @@ from typing import ClassVar
 import torch
 
 from rlfoundations.advantages import normalize
-from rlfoundations.algos.base import OnPolicyAlgorithm, flat
+from rlfoundations.algos.base import OnPolicyAlgorithm, explained_variance, flat
 from rlfoundations.rollout import Batch
 from rlfoundations.settings import PPOSettings
 
@@ -47,7 +47,7 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
     name: ClassVar[str] = "ppo"
     collection = "steps"
     metrics = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
-               "grad_norm", "lr", "clip_range", "epochs_run")
+               "grad_norm", "lr", "clip_range", "epochs_run", "explained_variance")
 
     def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
         s = self.s
@@ -93,4 +93,5 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         means = (sums / max(steps, 1)).tolist()
         return dict(zip(names, means, strict=True)) | {
             "grad_norm": norms / max(steps, 1), "clip_range": clip,
+            "explained_variance": explained_variance(values[batch.valid], returns[batch.valid]),
             "epochs_run": steps / max(1, -(-m // s.batch_size))}

@@ -13,6 +13,17 @@ import tyro
 from rlfoundations.settings import ALGORITHM_SETTINGS, check, make_settings, settings_class
 
 HELP = ("-h", "--help")
+EXIT_DIVERGED = 3
+
+
+@dataclass
+class _Resume:
+    """Continue a run from its checkpoint to its own budget (its settings: config.json)."""
+
+    resume: str
+    """The run directory to continue."""
+    quiet: bool = False
+    """No progress bar."""
 
 
 @dataclass
@@ -24,7 +35,8 @@ class _Where:
 
 
 def usage() -> str:
-    lines = ["usage: rlf train ALGO [OPTIONS]   (rlf train ALGO --help for its options)", ""]
+    lines = ["usage: rlf train ALGO [OPTIONS]   (rlf train ALGO --help for its options)",
+             "       rlf train --resume RUN_DIR  (continue a run from its checkpoint)", ""]
     for name, cls in ALGORITHM_SETTINGS.items():
         lines.append(f"  {name:<10} {(cls.__doc__ or '').strip().splitlines()[0]}")
     return "\n".join(lines)
@@ -34,6 +46,11 @@ def main(argv: list[str], prog: str) -> int:
     if not argv or argv[0] in HELP:
         print(usage())
         return 0
+    if argv[0] == "--resume" or argv[0].startswith("--resume="):
+        from rlfoundations.trainer import resume
+
+        r = tyro.cli(_Resume, args=argv, prog=prog)
+        return _report(resume(r.resume, quiet=r.quiet), r.resume)
     cls = settings_class(argv[0])
     argv, prog = argv[1:], f"{prog} {argv[0]}"
     # First pass: only --env and --preset (tyro parses them, ignoring the rest), so that the
@@ -47,9 +64,19 @@ def main(argv: list[str], prog: str) -> int:
     from rlfoundations.trainer import Trainer
 
     trainer = Trainer(settings)
-    summary = trainer.run()
+    return _report(trainer.run(), trainer.run_dir)
+
+
+def _report(summary: dict, run_dir) -> int:
+    """Print the summary line; the exit code: 0, 3 diverged, 130 interrupted."""
     print(json.dumps(summary))
-    if trainer.run_dir is not None:
-        print(f"run written to {trainer.run_dir}/ (config.json, progress.csv, summary.json, "
-              "model.safetensors, learning_curve.png)", file=sys.stderr)
+    if summary.get("diverged"):
+        print(f"rlf: the run diverged at env step {summary['diverged_at_env_steps']} (a "
+              "non-finite loss, gradient or parameter); the saved model is the last good "
+              f"checkpoint, from env step {summary['model_from_env_steps']}", file=sys.stderr)
+        return EXIT_DIVERGED
+    if run_dir is not None:
+        print(f"run written to {run_dir}/ (config.json, progress.csv, summary.json, "
+              "model.safetensors, checkpoint.safetensors, learning_curve.png)",
+              file=sys.stderr)
     return 130 if summary.get("interrupted") else 0

@@ -67,6 +67,24 @@ def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
     return envs
 
 
+def rng_states(envs: VectorEnv) -> list:
+    """The numpy RNG states of a vector env's envs (JSON-able), to restore with
+    :func:`set_rng_states`: per env where each env owns one (serial, Pendulum batch), else
+    the vector env's own ``np_random`` (Gymnasium's CartPoleVectorEnv draws from it)."""
+    own = getattr(envs, "rng_states", None)
+    if own is not None:
+        return own()
+    return [envs.np_random.bit_generator.state]
+
+
+def set_rng_states(envs: VectorEnv, states: list) -> None:
+    own = getattr(envs, "set_rng_states", None)
+    if own is not None:
+        own(states)
+    else:
+        envs.np_random.bit_generator.state = states[0]
+
+
 def _build(env_id: str, spec, num_envs: int, native: bool | None, kwargs: dict) -> VectorEnv:
     """The vector env itself: native batch, Gymnasium's vector entry point, or serial."""
     use_native = num_envs >= NATIVE_MIN_ENVS if native is None else native

@@ -156,6 +156,19 @@ class PendulumVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float3
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._default_high = np.array([DEFAULT_X, DEFAULT_Y])
 
+    def rng_states(self) -> list[Any]:
+        """Each env's numpy Generator state (JSON-able; None before its first reset)."""
+        return [None if g is None else g.bit_generator.state for g in self._rngs]
+
+    def set_rng_states(self, states: list[Any]) -> None:
+        for i, state in enumerate(states):
+            if state is not None:
+                if self._rngs[i] is None:
+                    self._rngs[i], _ = seeding.np_random(0)
+                rng = self._rngs[i]
+                assert rng is not None
+                rng.bit_generator.state = state
+
     @property
     def state(self) -> np.ndarray:
         """(N, 2) float64 copy of (th, thdot) per env."""

@@ -60,6 +60,14 @@ class SerialVectorEnv(VectorEnv):
         return (self._obs.copy(), self._rewards.copy(), self._terminated.copy(),
                 self._truncated.copy(), {})
 
+    def rng_states(self) -> list:
+        """Each env's numpy Generator state (JSON-able), for checkpoints."""
+        return [env.unwrapped.np_random.bit_generator.state for env in self.envs]
+
+    def set_rng_states(self, states: list) -> None:
+        for env, state in zip(self.envs, states, strict=True):
+            env.unwrapped.np_random.bit_generator.state = state
+
     def render(self):
         return self.envs[0].render()
 

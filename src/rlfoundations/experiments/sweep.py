@@ -29,7 +29,9 @@ class Job:
     run_dir: str = field(default="")
 
     def as_kwargs(self) -> dict:
-        return {**self.settings, "seed": self.seed, "run_dir": self.run_dir, "quiet": True}
+        # overwrite: a job's run directory that holds no finished run is run again
+        return {**self.settings, "seed": self.seed, "run_dir": self.run_dir, "quiet": True,
+                "overwrite": True}
 
 
 def grid(axes: Mapping[str, Iterable]) -> list[dict]:
@@ -83,7 +85,7 @@ def _done(job: Job) -> dict | None:
     except (json.JSONDecodeError, FileNotFoundError):
         return None
     wanted = json.loads(json.dumps({k: v for k, v in job.as_kwargs().items()
-                                    if k not in ("run_dir", "quiet")}))
+                                    if k not in ("run_dir", "quiet", "overwrite")}))
     differ = sorted(k for k, v in wanted.items() if config.get(k) != v)
     if config.get("algo") != job.algo:
         differ.insert(0, "algo")

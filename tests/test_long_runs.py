@@ -1,0 +1,183 @@
+"""Long runs that survive (issue 9, items 1, 2 and 6): checkpoints and resume, divergence
+caught, run directories never silently reused, the save order, TensorBoard."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from rlfoundations import train
+from rlfoundations.checkpoint import CHECKPOINT_FILE
+from rlfoundations.cli import main
+from rlfoundations.evaluate import load_policy
+from rlfoundations.runs import MODEL_FILE, read_json, read_progress
+from rlfoundations.trainer import Trainer, resume, settings_for
+
+LESSON = dict(env="CartPole-v1", episodes=60, eval_every=500, eval_episodes=3, quiet=True,
+              checkpoint_every=7, seed=3)
+
+
+def _without_time(rows):
+    """progress.csv rows without wall times, NaN as None (NaN != NaN)."""
+    return [{k: None if v != v else v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+class Crash(RuntimeError):
+    pass
+
+
+def test_lessons_reinforce_resumed_after_a_crash_is_the_uninterrupted_run(tmp_path):
+    """1 env, 1 episode per update: a run that crashes at update 25 and is resumed from its
+    checkpoint (update 21) ends with the same summary and the same progress.csv as a run
+    that never stopped (wall times aside)."""
+    full = train("reinforce", run_dir=str(tmp_path / "full"), **LESSON)
+
+    trainer = Trainer(settings_for("reinforce", run_dir=str(tmp_path / "cut"), **LESSON))
+    real, calls = trainer.agent.update, []
+
+    def update(batch):
+        calls.append(1)
+        if len(calls) == 25:
+            raise Crash("the machine went down")
+        return real(batch)
+
+    trainer.agent.update = update
+    with pytest.raises(Crash):
+        trainer.run()
+    cut = tmp_path / "cut"
+    assert read_json(cut / "summary.json")["error"].startswith("Crash")  # what was done is kept
+    resumed = resume(cut, quiet=True)
+    for summary in (full, resumed):
+        for key in ("train_wall_s", "solved_at_train_wall_s", "run_dir"):
+            summary.pop(key)
+    assert resumed == full
+    assert (_without_time(read_progress(cut)) == _without_time(read_progress(tmp_path / "full")))
+    a = load_policy(cut)[0].state_dict()
+    b = load_policy(tmp_path / "full")[0].state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_sigkilled_ppo_run_resumes_to_a_complete_run_directory(tmp_path):
+    run = tmp_path / "ppo"
+    cmd = [sys.executable, "-m", "rlfoundations", "train", "ppo", "--env", "CartPole-v1",
+           "--total-timesteps", "60000", "--run-dir", str(run), "--quiet", "--eval-every", "0",
+           "--eval-episodes", "2", "--checkpoint-every", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline:  # wait for a checkpoint past the initial one
+            rows = (len((run / "progress.csv").read_text().splitlines())
+                    if (run / "progress.csv").exists() else 0)
+            if rows > 30:
+                break
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    assert not (run / "summary.json").exists()  # killed: no summary yet
+    r = subprocess.run([sys.executable, "-m", "rlfoundations", "train", "--resume", str(run),
+                        "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["env_steps"] >= 60000 and read_json(run / "summary.json") == summary
+    steps = [row["env_steps"] for row in read_progress(run, "update")]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)  # no row twice
+    load_policy(run)
+
+
+def test_a_diverging_run_stops_with_its_last_good_model(tmp_path, capsys):
+    run = tmp_path / "nan"
+    code = main(["train", "reinforce", "--env", "Pendulum-v1", "--preset", "none",
+                 "--episodes", "100", "--lr", "1000", "--run-dir", str(run), "--quiet",
+                 "--eval-episodes", "2"])
+    out, err = capsys.readouterr()
+    assert code == 3 and "diverged at env step" in err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["diverged"] is True and summary["episodes"] < 100
+    assert summary["model_from_env_steps"] < summary["diverged_at_env_steps"]
+    policy, _ = load_policy(run)  # loads: the weights are finite
+    assert all(torch.isfinite(p).all() for p in policy.parameters())
+    rows = read_progress(run, "update")
+    assert not np.isfinite(rows[-1]["loss"]) or not np.isfinite(rows[-1]["grad_norm"])
+    assert all(np.isfinite(r["loss"]) for r in rows[:-1])
+
+
+def test_eval_refuses_non_finite_weights(tmp_path, capsys):
+    run = tmp_path / "r"
+    train("reinforce", episodes=2, run_dir=str(run), quiet=True, eval_episodes=2)
+    from safetensors.torch import load_file, save_file
+
+    tensors = load_file(run / MODEL_FILE)
+    tensors["policy.net.0.weight"][0, 0] = float("nan")
+    save_file(tensors, run / MODEL_FILE)
+    assert main(["eval", str(run)]) == 2
+    assert "non-finite weights" in capsys.readouterr().err
+
+
+def test_an_existing_run_directory_is_refused_unless_overwritten(tmp_path, capsys):
+    run = tmp_path / "r"
+    train("ppo", total_timesteps=512, run_dir=str(run), quiet=True, eval_episodes=2)
+    code = main(["train", "reinforce", "--episodes", "3", "--run-dir", str(run), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "already holds a run" in err and "--resume" in err
+    assert read_json(run / "config.json")["algo"] == "ppo"  # untouched
+    assert main(["train", "reinforce", "--episodes", "3", "--run-dir", str(run), "--quiet",
+                 "--overwrite", "--eval-episodes", "2"]) == 0
+    assert read_json(run / "config.json")["algo"] == "reinforce"
+    assert read_json(run / "summary.json")["episodes"] == 3
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    assert main(["train", "reinforce", "--run-dir", str(a_file), "--quiet"]) == 2
+    assert "is a file, not a directory" in capsys.readouterr().err
+
+
+def test_a_failed_plot_never_costs_the_summary(tmp_path, monkeypatch, capsys):
+    import rlfoundations.plots as plots
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(plots, "learning_curve", full_disk)
+    summary = train("reinforce", episodes=3, run_dir=str(tmp_path / "r"), quiet=True,
+                    eval_episodes=2)
+    assert read_json(tmp_path / "r" / "summary.json") == summary
+    assert "learning_curve.png not written" in capsys.readouterr().err
+    load_policy(tmp_path / "r")
+
+
+def test_resume_of_a_finished_run_changes_nothing(tmp_path):
+    run = tmp_path / "done"
+    first = train("reinforce", episodes=4, run_dir=str(run), quiet=True, eval_episodes=2)
+    again = resume(run, quiet=True)
+    assert again["episodes"] == first["episodes"] == 4
+    assert len(read_progress(run, "episode")) == 4
+    with pytest.raises(FileNotFoundError, match="no checkpoint to resume from"):
+        (run / CHECKPOINT_FILE).unlink() or resume(run)
+
+
+def test_tensorboard_logs_the_usual_keys(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = tmp_path / "tb"
+    train("ppo", total_timesteps=1024, run_dir=str(run), quiet=True, eval_episodes=2,
+          tensorboard=True)
+    acc = EventAccumulator(str(run / "tensorboard"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in ("charts/episodic_return", "charts/episodic_length", "losses/value_loss",
+                "losses/policy_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
+                "losses/explained_variance", "charts/learning_rate", "charts/SPS",
+                "eval/mean_return"):
+        assert tag in tags, tag
+    returns = [e.value for e in acc.Scalars("charts/episodic_return")]
+    csv_returns = [r["return"] for r in read_progress(run, "episode")]
+    np.testing.assert_allclose(returns, csv_returns, rtol=1e-5)
