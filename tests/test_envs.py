@@ -1,3 +1,5 @@
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -45,3 +47,43 @@ def test_missing_env_dependency_is_a_clear_error():
         pytest.skip("Box2D is installed here")
     with pytest.raises(ValueError, match="LunarLander-v3 needs a package that is not installed"):
         make_env("LunarLander-v3", 1)
+
+
+def test_mujoco_env_loads_and_steps():
+    pytest.importorskip("mujoco")
+    envs = make_env("Hopper-v5", 2)
+    assert isinstance(envs, SerialVectorEnv)
+    obs, _ = envs.reset(seed=0)
+    assert obs.shape == (2, 11)
+    obs2, reward, terminated, truncated, _ = envs.step(np.zeros((2, 3)))
+    assert obs2.shape == (2, 11) and reward.shape == (2,) and not np.array_equal(obs, obs2)
+    envs.close()
+
+
+def test_missing_mujoco_is_a_one_line_error(monkeypatch):
+    import sys
+
+    # Pretend MuJoCo is not installed: `import mujoco` fails, and Gymnasium's MuJoCo modules
+    # (possibly imported by another test in this process) must be imported afresh.
+    for name in [m for m in sys.modules if m.startswith("gymnasium.envs.mujoco")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "mujoco", None)
+    with pytest.raises(ValueError) as info:
+        make_env("HalfCheetah-v5", 1)
+    message = str(info.value)
+    assert "pip install 'rlfoundations[mujoco]'" in message and "HalfCheetah-v5" in message
+    assert "\n" not in message
+
+
+def test_prepare_rendering_defaults_mujoco_gl_only_for_mujoco(monkeypatch):
+    from rlfoundations.envs import needs_mujoco, prepare_rendering
+
+    assert needs_mujoco("Walker2d-v5") and not needs_mujoco("CartPole-v1")
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    prepare_rendering("CartPole-v1")
+    assert "MUJOCO_GL" not in os.environ
+    prepare_rendering("Hopper-v5")
+    assert os.environ["MUJOCO_GL"] == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    prepare_rendering("Hopper-v5")
+    assert os.environ["MUJOCO_GL"] == "osmesa"  # the user's choice is kept

@@ -16,12 +16,39 @@ marks such steps invalid (``rlfoundations.rollout``).
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from rlfoundations.envs.serial import SerialVectorEnv
 
 NATIVE_MIN_ENVS = 4
+MUJOCO_EXTRA = "rlfoundations[mujoco]"
+
+
+def needs_mujoco(spec: gym.envs.registration.EnvSpec | str) -> bool:
+    """Whether the env is one of Gymnasium's MuJoCo robots (Hopper-v5, HalfCheetah-v5, ...)."""
+    if isinstance(spec, str):
+        spec = check_env_id(spec)
+    entry = spec.entry_point if isinstance(spec.entry_point, str) else getattr(
+        spec.entry_point, "__module__", "")
+    return entry.startswith("gymnasium.envs.mujoco")
+
+
+def prepare_rendering(env_id: str) -> None:
+    """Defaults for rendering ``rgb_array`` frames on a machine without a screen; call it
+    before ``gym.make(env_id, render_mode="rgb_array")``. A variable the user set is kept.
+
+    * ``SDL_VIDEODRIVER=dummy``: else pygame (classic control) looks for a display.
+    * ``MUJOCO_GL=egl`` for MuJoCo envs: unset, Gymnasium tries glfw first, which fails
+      headless with "an OpenGL platform library has not been loaded" (measured here; osmesa
+      fails too, EGL works). Gymnasium reads it when the renderer is made, so setting it
+      after ``import mujoco`` still works.
+    """
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    if needs_mujoco(env_id):
+        os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _native(env_id: str):
@@ -59,7 +86,12 @@ def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
     num_envs = int(num_envs)
     try:
         envs = _build(env_id, spec, num_envs, native, kwargs)
-    except gym.error.DependencyNotInstalled as exc:
+    except (gym.error.DependencyNotInstalled, ImportError) as exc:
+        if needs_mujoco(spec):
+            raise ValueError(f"{env_id} needs MuJoCo, which is not installed: "
+                             f"pip install '{MUJOCO_EXTRA}'") from None
+        if not isinstance(exc, gym.error.DependencyNotInstalled):
+            raise
         raise ValueError(f"{env_id} needs a package that is not installed: {exc}") from None
     if envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) != AutoresetMode.NEXT_STEP:
         raise ValueError(f"{env_id}: expected NEXT_STEP autoreset, got "
