@@ -443,7 +443,12 @@ class ManualPPO:
                 self.p[f"w{k}"][1, :, :lv.out_features].copy_(lv.weight.T)
                 self.p[f"b{k}"][1, 0, :lv.out_features].copy_(lv.bias)
             self.p["log_std"].copy_(policy.log_std)
-        self.optimizer = torch.optim.Adam([self.flat], lr=cfg.lr, fused=True)
+        # Adam's state for the one flat tensor, stepped by torch._fused_adam_ directly: the
+        # same kernel torch.optim.Adam(fused=True) calls, without its Python bookkeeping,
+        # which the profiler put at about 2x the kernel's own time (0.32 of 0.47 ms a step,
+        # on a busy machine)
+        self.exp_avg, self.exp_avg_sq = torch.zeros(n), torch.zeros(n)
+        self.step_count = torch.zeros(())  # float32, as torch.optim.Adam keeps it on the CPU
         self.params = [self.flat]
         self.act = act
 
@@ -526,6 +531,19 @@ class ManualPPO:
         # the value head's padded columns: dout[1, :, 1:] = 0, so their gradient is exactly 0
         return loss, pg_loss, value_loss, entropy, log_ratio, ratio
 
+    @torch.no_grad()
+    def adam_step(self) -> None:
+        """Adam (Kingma and Ba 2015), beta = (0.9, 0.999), eps 1e-8, on the flat buffer:
+
+            m <- b1 m + (1 - b1) g,   v <- b2 v + (1 - b2) g^2,   k <- k + 1
+            theta <- theta - lr (m / (1 - b1^k)) / (sqrt(v / (1 - b2^k)) + eps)
+        """
+        self.step_count += 1
+        torch._fused_adam_([self.flat.data], [self.flat.grad], [self.exp_avg],
+                           [self.exp_avg_sq], [], [self.step_count], lr=self.cfg.lr,
+                           beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False,
+                           maximize=False)
+
     def update(self, data, gen: torch.Generator) -> dict[str, float]:
         cfg = self.cfg
         obs, actions, advantages, returns = data
@@ -547,7 +565,7 @@ class ManualPPO:
                     # torch.nn.utils.clip_grad_norm_'s maths on the one flat gradient
                     norm = torch.linalg.vector_norm(grad)
                     grad.mul_(torch.clamp(cfg.max_grad_norm / (norm + 1e-6), max=1.0))
-                self.optimizer.step()
+                self.adam_step()
                 with torch.no_grad():
                     approx_kl = ((ratio - 1.0) - log_ratio).mean()
                     clip_fraction = ((ratio - 1.0).abs() > cfg.clip_range).float().mean()
@@ -677,16 +695,37 @@ def make_system(opts: Options | None, cfg: Zoo, seed: int = 0):
     return lambda: fast.update(data, gen)
 
 
-def compare(systems: dict[str, Callable[[], object]], repeats: int, updates: int,
-            steps_per_update: int) -> dict[str, float]:
-    """ms per gradient step, median over repeats, systems interleaved."""
-    for fn in systems.values():  # warm-up (allocator, Adam state, MKL)
-        fn()
-    times = {k: [] for k in systems}
+@dataclass(frozen=True)
+class Run:
+    """A system to time: one update per call, under its own flush-denormal and threads."""
+
+    fn: Callable[[], object]
+    flush: bool = False
+    threads: int = 1
+    steps: int = HALFCHEETAH.steps_per_update
+
+
+def compare(systems: dict[str, Run], repeats: int, updates: int = 1,
+            seed: int = 0) -> dict[str, float]:
+    """ms per gradient step, median over repeats. Every repeat times every system once, in a
+    fresh random order, so load that comes and goes on the shared machine (it moved single
+    figures 2x within minutes) falls on all systems alike."""
+    def one(run: Run) -> float:
+        torch.set_flush_denormal(run.flush)
+        torch.set_num_threads(run.threads)
+        dt = sum(timed(run.fn) for _ in range(updates))
+        torch.set_flush_denormal(False)
+        torch.set_num_threads(1)
+        return 1e3 * dt / (updates * run.steps)
+
+    for run in systems.values():  # warm-up (allocator, Adam state, MKL)
+        one(run)
+    rng = np.random.default_rng(seed)
+    times: dict[str, list[float]] = {k: [] for k in systems}
+    names = list(systems)
     for _ in range(repeats):
-        for name, fn in systems.items():
-            dt = sum(timed(fn) for _ in range(updates))
-            times[name].append(1e3 * dt / (updates * steps_per_update))
+        for i in rng.permutation(len(names)):
+            times[names[i]].append(one(systems[names[i]]))
     return {k: median(v) for k, v in times.items()}
 
 
@@ -702,29 +741,35 @@ def print_rows(title: str, rows: list[tuple[str, ...]], header: tuple[str, ...])
         print(fmt.format(*r))
 
 
-def breakdown(cfg: Zoo, repeats: int, denormal: bool) -> dict[str, float]:
-    torch.set_flush_denormal(denormal)
-    policy, value = make_models(0, cfg)
-    data = fake_rollout(policy, 1)
-    params = [*policy.parameters(), *value.parameters()]
-    optimizer = adam(params, cfg.lr)
-    gen = torch.Generator().manual_seed(2)
-    plain_update(policy, value, optimizer, params, data, cfg, gen)
-    per = {k: [] for k in Phases.NAMES}
+def breakdown(cfg: Zoo, repeats: int) -> dict[bool, dict[str, float]]:
+    """Phases of the plain path, flush-denormal off and on alternating per repeat."""
+    setups = {}
+    for flush in (False, True):
+        policy, value = make_models(0, cfg)
+        data = fake_rollout(policy, 1)
+        params = [*policy.parameters(), *value.parameters()]
+        optimizer = adam(params, cfg.lr)
+        gen = torch.Generator().manual_seed(2)
+        setups[flush] = (policy, value, optimizer, params, data, cfg, gen)
+        plain_update(*setups[flush])
+    per = {f: {k: [] for k in Phases.NAMES} for f in setups}
     for _ in range(repeats):
-        ph = Phases()
-        plain_update(policy, value, optimizer, params, data, cfg, gen, ph)
-        for k in Phases.NAMES:
-            per[k].append(1e3 * ph.s[k] / ph.steps)
+        for flush, args in setups.items():
+            torch.set_flush_denormal(flush)
+            ph = Phases()
+            plain_update(*args, ph)
+            for k in Phases.NAMES:
+                per[flush][k].append(1e3 * ph.s[k] / ph.steps)
     torch.set_flush_denormal(False)
-    return {k: median(v) for k, v in per.items()}
+    return {f: {k: median(v) for k, v in d.items()} for f, d in per.items()}
 
 
 # --------------------------------------------------------------------------- SB3
 
 
-def sb3_ms_per_step(cfg: Zoo, repeats: int) -> float | None:
-    """SB3 PPO.train() on a filled rollout buffer of the same shapes: ms per gradient step."""
+def sb3_train(cfg: Zoo) -> Callable[[], None] | None:
+    """SB3's PPO.train() on a filled rollout buffer of the same shapes (one update per call:
+    the buffer is flattened once and reused), or None without stable-baselines3."""
     try:
         import gymnasium as gym
         from stable_baselines3 import PPO
@@ -752,11 +797,7 @@ def sb3_ms_per_step(cfg: Zoo, repeats: int) -> float | None:
             buf.add(o, actions.numpy(), rng.standard_normal(1).astype(np.float32),
                     np.array([t == 0]), values, log_probs)
         buf.compute_returns_and_advantage(torch.zeros(1, 1), np.zeros(1, dtype=bool))
-    steps = cfg.steps_per_update
-    model.train()
-    times = [1e3 * timed(model.train) / steps for _ in range(repeats)]
-    env.close()
-    return median(times)
+    return model.train
 
 
 # --------------------------------------------------------------------------- denormals
@@ -930,95 +971,81 @@ def main(argv: list[str] | None = None) -> None:
         print(line)
 
     # 1. the breakdown
-    rows = []
-    bd = {d: breakdown(cfg, args.repeats, d) for d in (False, True)}
-    for k in Phases.NAMES:
-        rows.append((k, f"{bd[False][k]:.3f}", f"{bd[True][k]:.3f}"))
+    bd = breakdown(cfg, args.repeats)
+    rows = [(k, f"{bd[False][k]:.3f}", f"{bd[True][k]:.3f}") for k in Phases.NAMES]
     rows.append(("total", f"{sum(bd[False].values()):.3f}", f"{sum(bd[True].values()):.3f}"))
     print_rows("## 1. Plain path, ms per gradient step by phase (median of repeats)", rows,
                ("phase", "flush_denormal off", "flush_denormal on"))
 
-    # 2. each speed-up alone, then combined, with and without flush-denormal
+    # 2. each speed-up alone, then combined
+    def run(opts, flush=False, threads=1, zoo=cfg):
+        return Run(make_system(opts, zoo), flush, threads, zoo.steps_per_update)
+
     singles = {
-        "plain (fused Adam, clip_grad_norm_, fancy indexing)": None,
-        "Adam foreach instead of fused": replace(PLAIN_OPTS, adam="foreach"),
-        "Adam for-loop": replace(PLAIN_OPTS, adam="loop"),
-        "manual global-norm clip": replace(PLAIN_OPTS, manual_clip=True),
-        "permute once per epoch + slices": replace(PLAIN_OPTS, slice_minibatches=True),
-        "inference_mode for old log-probs": replace(PLAIN_OPTS, inference_mode=True),
-        "metrics without per-step .item()": replace(PLAIN_OPTS, lazy_metrics=True),
-        "fused policy+value net": replace(PLAIN_OPTS, fused_net=True),
-        "all combined": ALL_FAST,
-        "hand-written backward, flat params (ManualPPO)": "manual",
+        "plain (fused Adam, clip_grad_norm_, fancy indexing)": run(None),
+        "plain + flush_denormal": run(None, True),
+        "Adam foreach instead of fused": run(replace(PLAIN_OPTS, adam="foreach")),
+        "Adam for-loop": run(replace(PLAIN_OPTS, adam="loop")),
+        "manual global-norm clip": run(replace(PLAIN_OPTS, manual_clip=True)),
+        "permute once per epoch + slices": run(replace(PLAIN_OPTS, slice_minibatches=True)),
+        "inference_mode for old log-probs": run(replace(PLAIN_OPTS, inference_mode=True)),
+        "metrics without per-step .item()": run(replace(PLAIN_OPTS, lazy_metrics=True)),
+        "fused policy+value net": run(replace(PLAIN_OPTS, fused_net=True)),
+        "all combined": run(ALL_FAST),
+        "all combined + flush_denormal": run(ALL_FAST, True),
+        "hand-written backward, flat params (ManualPPO)": run("manual"),
+        "ManualPPO + flush_denormal": run("manual", True),
     }
-    results = {}
-    for denormal in (False, True):
-        torch.set_flush_denormal(denormal)
-        systems = {k: make_system(o, cfg) for k, o in singles.items()}
-        results[denormal] = compare(systems, args.repeats, args.updates, steps)
-    torch.set_flush_denormal(False)
-    base = results[False]["plain (fused Adam, clip_grad_norm_, fancy indexing)"]
-    rows = [(k, f"{results[False][k]:.3f}", f"{base / results[False][k]:.2f}x",
-             f"{results[True][k]:.3f}", f"{base / results[True][k]:.2f}x") for k in singles]
-    print_rows("## 2. Speed-ups, ms per gradient step (1 thread); speed-up vs plain, "
-               "flush_denormal off", rows, ("system", "ms (denormal off)", "vs plain",
-                                            "ms (flush on)", "vs plain"))
+    res = compare(singles, args.repeats, args.updates)
+    base = res["plain (fused Adam, clip_grad_norm_, fancy indexing)"]
+    rows = [(k, f"{v:.3f}", f"{base / v:.2f}x") for k, v in res.items()]
+    print_rows("## 2. Speed-ups one by one and combined, ms per gradient step (1 thread)", rows,
+               ("system", "ms", "vs plain"))
 
     # 3. threads
-    torch.set_flush_denormal(True)
-    rows = []
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        r = compare({"plain": make_system(None, cfg), "all combined": make_system(ALL_FAST, cfg),
-                     "ManualPPO": make_system("manual", cfg)}, args.repeats, args.updates, steps)
-        rows += [(f"{k}, {threads} thread(s)", f"{v:.3f}") for k, v in r.items()]
-    torch.set_num_threads(1)
-    print_rows("## 3. torch threads (flush_denormal on), ms per gradient step", rows,
-               ("system", "ms"))
+    res = compare({f"{name}, {t} thread(s)": run(o, True, t)
+                   for name, o in (("plain", None), ("ManualPPO", "manual")) for t in (1, 2)},
+                  args.repeats, args.updates)
+    print_rows("## 3. torch threads (flush_denormal on), ms per gradient step",
+               [(k, f"{v:.3f}") for k, v in res.items()], ("system", "ms"))
 
     if not args.no_compile:
-        rows = []
         try:
             policy, value = make_models(0, cfg)
             data = fake_rollout(policy, 1)
             gen = torch.Generator().manual_seed(2)
             fast = FastPPO(policy, value, cfg, replace(ALL_FAST, compile=True))
+            torch.set_flush_denormal(True)
             t_compile = timed(lambda: fast.update(data, gen))
-            sys_c = {"all combined": make_system(ALL_FAST, cfg),
-                     "all combined + torch.compile(loss)": lambda: fast.update(data, gen)}
-            r = compare(sys_c, args.repeats, args.updates, steps)
-            rows = [(k, f"{v:.3f}") for k, v in r.items()]
+            res = compare({"all combined + flush": run(ALL_FAST, True),
+                           "all combined + flush + torch.compile(loss)":
+                               Run(lambda: fast.update(data, gen), True)},
+                          args.repeats, args.updates)
+            rows = [(k, f"{v:.3f}") for k, v in res.items()]
             rows.append(("first update with compile (s)", f"{t_compile:.1f}"))
         except Exception as exc:  # noqa: BLE001 - report, do not die: compile is optional
             rows = [("torch.compile failed", f"{type(exc).__name__}: {str(exc)[:80]}")]
-        print_rows("## 3b. torch.compile (flush_denormal on), ms per gradient step", rows,
-                   ("system", "ms"))
-    torch.set_flush_denormal(False)
+        print_rows("## 3b. torch.compile, ms per gradient step", rows, ("system", "ms"))
 
     if not args.no_sb3:
         rows = []
         for zoo in (HALFCHEETAH, HOPPER):
-            for denormal in (False, True):
-                torch.set_flush_denormal(denormal)
-                sb3 = sb3_ms_per_step(zoo, args.repeats)
-                if sb3 is None:
-                    break
-                ours = compare({"all": make_system(ALL_FAST, zoo),
-                                "plain": make_system(None, zoo),
-                                "manual": make_system("manual", zoo)}, args.repeats,
-                               args.updates, zoo.steps_per_update)
-                flag = f"{zoo.env_id} shapes, flush_denormal {'on' if denormal else 'off'}"
-                rows += [(f"SB3 PPO.train(), {flag}", f"{sb3:.3f}", "1.00x"),
-                         (f"ours plain, {flag}", f"{ours['plain']:.3f}",
-                          f"{sb3 / ours['plain']:.2f}x"),
-                         (f"ours all combined, {flag}", f"{ours['all']:.3f}",
-                          f"{sb3 / ours['all']:.2f}x"),
-                         (f"ours ManualPPO, {flag}", f"{ours['manual']:.3f}",
-                          f"{sb3 / ours['manual']:.2f}x")]
-        torch.set_flush_denormal(False)
+            train = sb3_train(zoo)
+            if train is None:
+                rows = [("stable-baselines3 not installed", "-", "-")]
+                break
+            res = compare({"SB3 PPO.train()": Run(train, False, 1, zoo.steps_per_update),
+                           "SB3 PPO.train() + flush": Run(train, True, 1, zoo.steps_per_update),
+                           "ours plain": run(None, False, zoo=zoo),
+                           "ours plain + flush": run(None, True, zoo=zoo),
+                           "ours all combined + flush": run(ALL_FAST, True, zoo=zoo),
+                           "ours ManualPPO + flush": run("manual", True, zoo=zoo)},
+                          args.repeats, args.updates)
+            sb3 = res["SB3 PPO.train()"]
+            rows += [(f"{zoo.env_id} shapes ({zoo.steps_per_update} steps of {zoo.batch_size})",
+                      k, f"{v:.3f}", f"{sb3 / v:.2f}x") for k, v in res.items()]
         print_rows("## 4. Stable-Baselines3 on the same shapes, ms per gradient step (1 thread)",
-                   rows or [("stable-baselines3 not installed", "-", "-")],
-                   ("system", "ms", "SB3 / system"))
+                   rows, ("shapes", "system", "ms", "SB3 / system"))
 
     if args.denormals:
         print(f"\n## 5. Denormals in real training ({cfg.env_id}, plain path, flush off)")
@@ -1036,14 +1063,24 @@ def main(argv: list[str] | None = None) -> None:
                                           ("ManualPPO + flush", "manual", True)):
                     torch.set_flush_denormal(flush)
                     res.setdefault(name, []).append(mini_train(zoo, args.train_updates, opts))
-            torch.set_flush_denormal(False)
+                torch.set_flush_denormal(False)
+                if not args.no_sb3:
+                    try:
+                        from mujoco_ppo import run_sb3  # benchmarks/ is on sys.path
+                    except ImportError:
+                        continue
+                    r = run_sb3(zoo.env_id, 0, args.train_updates * N_STEPS, 0)
+                    res.setdefault("SB3 learn() + VecNormalize", []).append(
+                        {"collect_s": float("nan"), "update_s": float("nan"),
+                         "total_s": r["train_s"], "env_steps": r["env_steps"]})
             for name, rs in res.items():
                 c = median(r["collect_s"] for r in rs)
                 u = median(r["update_s"] for r in rs)
+                total = median(r.get("total_s", r["collect_s"] + r["update_s"]) for r in rs)
                 n = rs[0]["env_steps"]
                 rows.append((zoo.env_id, name, f"{1e6 * c / n:.0f}",
                              f"{1e3 * u / (n / N_STEPS * zoo.steps_per_update):.3f}",
-                             f"{n / (c + u):.0f}"))
+                             f"{n / total:.0f}"))
         print_rows(f"## 6. Zoo-settings training on the real env, {args.train_updates} updates "
                    f"x 512 steps, median of {args.train_repeats}", rows,
                    ("env", "update path", "collect us/step", "update ms/grad step",
