@@ -57,7 +57,11 @@ class RunningMeanStd:
         x = np.asarray(x, dtype=np.float64)
         if x.shape[1:] != self.shape or x.shape[0] == 0:
             raise ValueError(f"expected a batch of shape (n >= 1, *{self.shape}), got {x.shape}")
-        self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
+        if x.shape[0] == 1:  # one env's step: its mean is the row, its variance 0 (the
+            # collector calls this every step; np.mean + np.var cost more than the merge)
+            self.update_from_moments(x[0], 0.0, 1)
+        else:
+            self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
 
     def update_from_moments(self, batch_mean: np.ndarray, batch_var: np.ndarray,
                             batch_count: float) -> None:
@@ -129,9 +133,15 @@ class ObservationNormalizer:
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         """(obs - mu) / sqrt(sigma^2 + eps), clipped to +-clip; the statistics do not move."""
-        self._flat(obs)  # shape check
-        z = (np.asarray(obs, np.float64) - self.rms.mean) / np.sqrt(self.rms.var + self.eps)
-        return np.clip(z, -self.clip, self.clip).astype(self.dtype, copy=False)
+        obs = np.asarray(obs)
+        if obs.shape[-len(self.rms.shape):] != self.rms.shape:
+            self._flat(obs)  # raises with the message
+        z = obs - self.rms.mean
+        z /= np.sqrt(self.rms.var + self.eps)
+        # np.minimum/np.maximum: np.clip's dispatch cost several times more on a (1, 17) row
+        np.minimum(z, self.clip, out=z)
+        np.maximum(z, -self.clip, out=z)
+        return z.astype(self.dtype, copy=False)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         if self.training:
@@ -194,7 +204,8 @@ class RewardScaler:
     def scale(self, rewards: np.ndarray) -> np.ndarray:
         """r / sqrt(Var[G] + eps), clipped to +-clip; nothing is updated."""
         r = np.asarray(rewards, np.float64) / np.sqrt(self.rms.var + self.eps)
-        return np.clip(r, -self.clip, self.clip)
+        np.minimum(r, self.clip, out=r)
+        return np.maximum(r, -self.clip, out=r)
 
     def __call__(self, rewards: np.ndarray, dones: np.ndarray,
                  valid: np.ndarray | None = None) -> np.ndarray:
