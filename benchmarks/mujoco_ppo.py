@@ -7,7 +7,9 @@ Stable-Baselines3 PPO with the hyperparameters of ``benchmarks/presets/zoo-ppo-<
 (rl-baselines3-zoo's hyperparams/ppo.yml ``*-v3`` entries, in this project's setting names),
 ``VecNormalize`` (observations and rewards, clip 10, its gamma the preset's, as the Zoo
 sets it), ``make_vec_env`` envs, ``device="cpu"`` and one torch thread (SB3's fastest
-setting here, see docs/benchmarks.md). Training time is ``model.learn`` alone: model
+setting here, see docs/benchmarks.md). Training time is ``model.learn`` alone, as wall time
+and as this thread's CPU time (robust to a busy shared machine; SB3 runs in one thread
+here, DummyVecEnv and all): model
 construction and the final evaluation are outside the clock, and nothing evaluates during
 training; a callback records the wall time at the end of each rollout, so steps/s can also
 be read after the first update (``--json``).
@@ -80,16 +82,18 @@ def run_sb3(env_id: str, seed: int, steps: int, eval_episodes: int) -> dict:
             return True
 
     clock = WallClock()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     clock.t0 = t0
     model.learn(total_timesteps=steps, callback=clock)
-    train_s = time.perf_counter() - t0
+    train_s, train_cpu_s = time.perf_counter() - t0, time.thread_time() - c0
     eval_mean = float("nan")
     if eval_episodes:
         eval_mean = evaluate_sb3(model, env, env_id, seed, eval_episodes)
     env.close()
     return {"system": "SB3", "env": env_id, "seed": seed, "env_steps": model.num_timesteps,
-            "train_s": train_s, "steps_per_s": model.num_timesteps / train_s,
+            "train_s": train_s, "train_cpu_s": train_cpu_s,
+            "steps_per_s": model.num_timesteps / train_s,
+            "steps_per_cpu_s": model.num_timesteps / train_cpu_s,
             "eval_mean": eval_mean, "marks": clock.marks}
 
 
@@ -129,16 +133,18 @@ def main(argv: list[str] | None = None) -> None:
             r = run_sb3(env_id, seed, args.steps, args.eval_episodes)
             results.append(r)
             print(f"{r['system']} {env_id} seed {seed}: {r['env_steps']} steps in "
-                  f"{r['train_s']:.1f} s = {r['steps_per_s']:.0f} env steps/s; "
-                  f"eval {r['eval_mean']:.0f}", flush=True)
+                  f"{r['train_s']:.1f} s = {r['steps_per_s']:.0f} env steps/s "
+                  f"({r['steps_per_cpu_s']:.0f} per CPU second); eval {r['eval_mean']:.0f}",
+                  flush=True)
     print("\n| system | env | seeds | env steps | median train s | median env steps/s | "
-          "eval mean (per seed) |")
-    print("|---|---|---:|---:|---:|---:|---|")
+          "per CPU s | eval mean (per seed) |")
+    print("|---|---|---:|---:|---:|---:|---:|---|")
     for env_id in args.envs:
         rs = [r for r in results if r["env"] == env_id]
         print(f"| SB3 | {env_id} | {len(rs)} | {rs[0]['env_steps']} | "
               f"{statistics.median(r['train_s'] for r in rs):.1f} | "
               f"{statistics.median(r['steps_per_s'] for r in rs):.0f} | "
+              f"{statistics.median(r['steps_per_cpu_s'] for r in rs):.0f} | "
               + ", ".join(f"{r['eval_mean']:.0f}" for r in rs) + " |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))

@@ -44,6 +44,13 @@ OBS_DIM, ACT_DIM, N_STEPS = 17, 6, 512
 LOG_2PI = math.log(2.0 * math.pi)
 FLT_MIN = float(torch.finfo(torch.float32).tiny)  # smallest normal float32, 1.18e-38
 
+# The clock: CPU time of this thread by default. Everything timed here runs on one thread
+# (torch.set_num_threads(1), MuJoCo and SB3 in-process), and on the shared 2-core machine
+# (load average 4 to 6 while this was written) wall time moved 3 to 6x from one minute to
+# the next while CPU time stayed within about 20%. --clock wall gives wall time; the
+# 2-thread rows always use it (the second thread's time is not this thread's).
+CLOCK = time.thread_time
+
 
 @dataclass(frozen=True)
 class Zoo:
@@ -132,7 +139,7 @@ def plain_update(policy, value, optimizer, params, data, cfg: Zoo, gen: torch.Ge
         L = -mean min(r A, clip(r, 1 - eps, 1 + eps) A) + vf_coef mean (V - R)^2 - ent_coef H
     """
     obs, actions, advantages, returns = data
-    clock = time.perf_counter
+    clock = CLOCK
     with torch.no_grad():
         old_log_prob, _ = policy.log_prob_entropy(obs, actions)
     m = len(obs)
@@ -670,9 +677,9 @@ def _verdict(name, loss, ref_loss, grads, ref_grads, after, ref_after) -> str:
 
 
 def timed(fn: Callable[[], object]) -> float:
-    t = time.perf_counter()
+    t = CLOCK()
     fn()
-    return time.perf_counter() - t
+    return CLOCK() - t
 
 
 def median(xs) -> float:
@@ -711,9 +718,12 @@ def compare(systems: dict[str, Run], repeats: int, updates: int = 1,
     fresh random order, so load that comes and goes on the shared machine (it moved single
     figures 2x within minutes) falls on all systems alike."""
     def one(run: Run) -> float:
+        global CLOCK
         torch.set_flush_denormal(run.flush)
         torch.set_num_threads(run.threads)
+        clock, CLOCK = CLOCK, (time.perf_counter if run.threads > 1 else CLOCK)
         dt = sum(timed(run.fn) for _ in range(updates))
+        CLOCK = clock
         torch.set_flush_denormal(False)
         torch.set_num_threads(1)
         return 1e3 * dt / (updates * run.steps)
@@ -893,7 +903,7 @@ def mini_train(cfg: Zoo, updates: int, opts: Options | None, seed: int = 0,
     term = np.zeros(N_STEPS, bool)
     trunc = np.zeros(N_STEPS, bool)
     for u in range(updates):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         o = onorm(raw[None])
         for t in range(N_STEPS):
             obs[t] = o[0]
@@ -906,7 +916,7 @@ def mini_train(cfg: Zoo, updates: int, opts: Options | None, seed: int = 0,
                 raw, _ = env.reset()
             o = onorm(raw[None])
         obs[N_STEPS] = o[0]
-        t1 = time.perf_counter()
+        t1 = CLOCK()
         v = values(torch.from_numpy(obs)).double().numpy()
         # an episode end cuts the bootstrap: terminated -> 0, truncated -> treat as cut too
         # (SB3 bootstraps truncation with V(final obs); fine for a timing and census run)
@@ -916,7 +926,7 @@ def mini_train(cfg: Zoo, updates: int, opts: Options | None, seed: int = 0,
                 torch.from_numpy(adv[:, 0].astype(np.float32)),
                 torch.from_numpy(ret[:, 0].astype(np.float32)))
         learner.update(data, gen)
-        t2 = time.perf_counter()
+        t2 = CLOCK()
         collect_s += t1 - t0
         update_s += t2 - t1
         if census:
@@ -947,11 +957,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--train-updates", type=int, default=4,
                     help="updates per end-to-end training measurement (0: skip)")
     ap.add_argument("--train-repeats", type=int, default=3)
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                    help="cpu: this thread's CPU time (robust to load); wall: perf_counter")
     args = ap.parse_args(argv)
+    global CLOCK
+    CLOCK = time.thread_time if args.clock == "cpu" else time.perf_counter
     torch.set_num_threads(1)
     cfg = HALFCHEETAH
     steps = cfg.steps_per_update
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); HalfCheetah Zoo "
+    print(f"clock: {args.clock}; torch {torch.__version__}, {torch.get_num_threads()} thread(s); "
+          f"HalfCheetah Zoo "
           f"shapes: {N_STEPS} transitions, minibatch {cfg.batch_size}, {cfg.n_epochs} epochs = "
           f"{steps} gradient steps per update; repeats {args.repeats} x {args.updates} updates")
 
@@ -1070,9 +1085,10 @@ def main(argv: list[str] | None = None) -> None:
                     except ImportError:
                         continue
                     r = run_sb3(zoo.env_id, 0, args.train_updates * N_STEPS, 0)
+                    total = r["train_cpu_s"] if args.clock == "cpu" else r["train_s"]
                     res.setdefault("SB3 learn() + VecNormalize", []).append(
                         {"collect_s": float("nan"), "update_s": float("nan"),
-                         "total_s": r["train_s"], "env_steps": r["env_steps"]})
+                         "total_s": total, "env_steps": r["env_steps"]})
             for name, rs in res.items():
                 c = median(r["collect_s"] for r in rs)
                 u = median(r["update_s"] for r in rs)
