@@ -89,7 +89,25 @@ class RunningMeanStd:
         self.count = float(np.asarray(state["count"]).reshape(-1)[0])
 
 
-class ObservationNormalizer:
+class _Switch:
+    """``training`` (statistics move) or frozen (``eval()``: evaluation must not move them),
+    the names torch modules use."""
+
+    training: bool = True
+
+    @property
+    def frozen(self) -> bool:
+        return not self.training
+
+    def train(self, mode: bool = True):
+        self.training = bool(mode)
+        return self
+
+    def eval(self):
+        return self.train(False)
+
+
+class ObservationNormalizer(_Switch):
     """s -> clip((s - mu) / sqrt(sigma^2 + eps), -clip, clip), mu and sigma^2 running per dim.
 
     ``normalizer(obs)`` updates the statistics with the batch (while ``training``) and then
@@ -108,17 +126,6 @@ class ObservationNormalizer:
         self.rms = RunningMeanStd(obs_dim, epsilon)
         self.clip, self.eps, self.dtype = float(clip), float(eps), dtype
         self.training = True
-
-    @property
-    def frozen(self) -> bool:
-        return not self.training
-
-    def train(self, mode: bool = True) -> ObservationNormalizer:
-        self.training = bool(mode)
-        return self
-
-    def eval(self) -> ObservationNormalizer:
-        return self.train(False)
 
     def _flat(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs)
@@ -155,7 +162,7 @@ class ObservationNormalizer:
         self.rms.load_state_dict(state)
 
 
-class RewardScaler:
+class RewardScaler(_Switch):
     """r_t -> clip(r_t / sqrt(Var[G] + eps), -clip, clip) for learning; no mean is subtracted.
 
     Each env i keeps a running discounted return, reset where its episode ended:
@@ -189,17 +196,6 @@ class RewardScaler:
         self.rms = RunningMeanStd((), epsilon)
         self.returns = np.zeros(self.num_envs, np.float64)
         self.training = True
-
-    @property
-    def frozen(self) -> bool:
-        return not self.training
-
-    def train(self, mode: bool = True) -> RewardScaler:
-        self.training = bool(mode)
-        return self
-
-    def eval(self) -> RewardScaler:
-        return self.train(False)
 
     def scale(self, rewards: np.ndarray) -> np.ndarray:
         """r / sqrt(Var[G] + eps), clipped to +-clip; nothing is updated."""
