@@ -18,8 +18,11 @@ Systems, each stepped with pre-drawn uniform random actions (drawn before the cl
   data (e.g. Hopper's healthy-state check), so using it would mean re-writing those in
   numpy for a batch, as envs/pendulum.py does for Pendulum.
 
-Steps/s counts env steps (step calls x N), autoreset steps included. Random actions end
-Hopper and Walker2d episodes every 20 to 40 steps, so their figures include many resets
+Steps/s counts env steps (step calls x N), autoreset steps included, per wall second (the
+only fair clock for AsyncVectorEnv, whose work is in other processes) and, for the
+in-process systems, per CPU second of this thread (robust to a busy shared machine).
+Random actions end Hopper and Walker2d episodes every 20 to 40 steps, so their figures
+include many resets
 (a trained policy's episodes last up to 1000 steps). Every repeat measures every system in
 turn (interleaved, so the machine's noise falls on all alike); the table shows medians.
 """
@@ -92,9 +95,11 @@ def systems(env_id: str) -> dict[str, Callable[[int], object]]:
     }
 
 
-def rate(system, n: int, actions: list, seconds: float) -> float:
-    """Env steps per second over about ``seconds``."""
-    calls, start = 0, time.perf_counter()
+def rate(system, n: int, actions: list, seconds: float) -> tuple[float, float]:
+    """Env steps per second over about ``seconds``: per wall second, and per CPU second of
+    this thread (meaningful for the in-process systems only: AsyncVectorEnv's work is in
+    its workers)."""
+    calls, start, cpu = 0, time.perf_counter(), time.thread_time()
     deadline = start + seconds
     while True:
         for k in range(20):
@@ -102,7 +107,7 @@ def rate(system, n: int, actions: list, seconds: float) -> float:
         calls += 20
         now = time.perf_counter()
         if now >= deadline:
-            return calls * n / (now - start)
+            return calls * n / (now - start), calls * n / (time.thread_time() - cpu)
 
 
 class Physics:
@@ -179,6 +184,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-physics", action="store_true", help="skip the mujoco.rollout rows")
     args = ap.parse_args(argv)
     table: dict[tuple[str, int], dict[str, float]] = {}
+    cpu_rates: dict[tuple[str, int], dict[str, list[float]]] = {}
     for env_id in args.envs:
         for n in args.num_envs:
             made = {name: make(n) for name, make in systems(env_id).items()}
@@ -193,7 +199,10 @@ def main(argv: list[str] | None = None) -> None:
             rates: dict[str, list[float]] = {k: [] for k in made}
             for _ in range(args.repeats):
                 for name, s in made.items():
-                    rates[name].append(rate(s, n, actions, args.seconds))
+                    wall, cpu = rate(s, n, actions, args.seconds)
+                    rates[name].append(wall)
+                    if name != "AsyncVectorEnv":
+                        cpu_rates.setdefault((env_id, n), {}).setdefault(name, []).append(cpu)
             for s in made.values():
                 s.close()
             table[env_id, n] = {k: statistics.median(v) for k, v in rates.items()}
@@ -211,6 +220,13 @@ def main(argv: list[str] | None = None) -> None:
         best = max((k for k in row if "physics" not in k), key=row.get)
         cells = [(f"**{row[k]:,.0f}**" if k == best else f"{row[k]:,.0f}") for k in names]
         print(f"| {env_id} | {n} | " + " | ".join(cells) + " |")
+    inproc = list(next(iter(cpu_rates.values())))
+    print("\nIn-process systems, env steps per CPU second of this thread (robust to load):")
+    print("\n| env | num_envs | " + " | ".join(inproc) + " |")
+    print("|---|---:|" + "---:|" * len(inproc))
+    for (env_id, n), row in cpu_rates.items():
+        print(f"| {env_id} | {n} | " + " | ".join(f"{statistics.median(row[k]):,.0f}"
+                                                 for k in inproc) + " |")
 
 
 if __name__ == "__main__":

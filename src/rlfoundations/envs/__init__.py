@@ -9,6 +9,12 @@ random actions, see benchmarks/env_throughput.py):
   ``NATIVE_MIN_ENVS`` envs: a native batch pays 20 to 45 us of numpy overhead per step
   call, several times one CartPole step (6.5 us).
 
+MuJoCo robots (Hopper-v5, HalfCheetah-v5, ...; ``pip install 'rlfoundations[mujoco]'``) have
+no native batch and take SerialVectorEnv: at 1 to 8 envs it matched stepping the envs
+directly and beat SyncVectorEnv, and AsyncVectorEnv was 3 to 8x slower on the shared 2-core
+machine (benchmarks/mujoco_envs.py, docs/benchmarks.md). Rendering them headless needs
+``prepare_rendering`` (MUJOCO_GL=egl).
+
 Every one of them follows Gymnasium 1.x's NEXT_STEP autoreset: the step after an episode
 ends returns the reset observation with reward 0 and belongs to no episode; the rollout
 marks such steps invalid (``rlfoundations.rollout``).
