@@ -1,6 +1,7 @@
 """Where a Zoo-size PPO update spends its time, and what makes it faster (issue 8).
 
-    python benchmarks/ppo_update.py [--repeats 5] [--updates 2] [--no-sb3] [--no-compile]
+    python benchmarks/ppo_update.py [--repeats 7] [--updates 1] [--no-sb3] [--no-compile]
+                                    [--denormals 10] [--train-updates 4] [--clock cpu|wall]
 
 The RL Zoo's HalfCheetah settings: one env, n_steps 512, minibatch 64, 20 epochs, so one
 update is 160 gradient steps through two 256-256 ReLU MLPs (policy mean and value), with
@@ -9,19 +10,25 @@ rollout of 512 transitions with HalfCheetah's shapes (17 obs, 6 actions) stands 
 env: the update's cost does not depend on the values, except through denormal floats, which
 are counted separately on real HalfCheetah-v5 data (``--denormals``).
 
-Sections printed, each a table of medians over ``--repeats`` (systems interleaved, so the
-machine's noise falls on all of them alike):
+Sections printed, each a table of medians over ``--repeats`` (systems interleaved in a fresh
+random order each repeat, so the machine's noise falls on all of them alike):
 
 1. the plain path (``plain_update``, re-typed from src/rlfoundations/algos/ppo.py as of
    main 12ac803: fancy indexing per minibatch, autograd, clip_grad_norm_, fused Adam),
    broken into indexing, forward, backward, clipping, optimizer step and metrics;
-2. each candidate speed-up alone on top of the plain path, then combined (``FastPPO``);
+2. each candidate speed-up alone on top of the plain path, then combined (``FastPPO``), and
+   the hand-written backward over stacked networks and a flat buffer (``ManualPPO``);
 3. torch threads 1 vs 2; torch.compile (compile time and gain);
 4. Stable-Baselines3's own ``PPO.train()`` on the same shapes, time per gradient step;
-5. an equivalence check: every fast variant gives the plain path's loss and gradients
-   (float tolerance) on the same minibatch, and the same parameters after an update.
+5. denormal floats counted in real HalfCheetah-v5 training;
+6. end to end: Zoo-settings training on the real env (collection included), ours and SB3's
+   ``learn()`` side by side.
 
-The fast path is a prototype kept here, not in src: the lead wires it into the trainer.
+First, always, an equivalence check: every fast variant gives the plain path's loss and
+gradients (float tolerance) on the same minibatch, and the same parameters after an update;
+a mismatch stops the run. Times are this thread's CPU time unless ``--clock wall`` (see
+CLOCK below). The fast paths are prototypes kept here, not in src: the lead wires one into
+the trainer.
 """
 
 from __future__ import annotations
