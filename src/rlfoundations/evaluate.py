@@ -20,7 +20,7 @@ class Evaluator:
     def __init__(self, policy: Policy, env_id: str, episodes: int = 20, seed: int = 10_000):
         self.envs = make_env(env_id, episodes)
         actor = make_actor(policy, np.random.default_rng(seed), self.envs.single_action_space)
-        self.collector = Collector(self.envs, actor, seed)
+        self.collector = Collector(self.envs, actor, seed, transform=frozen_transform(policy))
 
     def __call__(self) -> np.ndarray:
         """The returns of one evaluation, (episodes,)."""
@@ -28,6 +28,24 @@ class Evaluator:
 
     def close(self) -> None:
         self.envs.close()
+
+
+def frozen_transform(policy: Policy):
+    """The policy's observation normalization with its statistics frozen (evaluation must
+    not move them), or None when it has none."""
+    norm = getattr(policy, "obs_normalizer", None)
+    return None if norm is None else norm.normalize
+
+
+def model_extras(policy: Policy) -> dict:
+    """What model.safetensors stores beside the networks: "obs_norm.*" (mean, var, count)."""
+    import torch
+
+    norm = getattr(policy, "obs_normalizer", None)
+    if norm is None:
+        return {}
+    return {f"obs_norm.{k}": torch.from_numpy(np.asarray(v)) for k, v in
+            norm.state_dict().items()}
 
 
 def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
@@ -39,11 +57,13 @@ def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
     prepare_rendering(env_id)  # headless: SDL's dummy driver, MuJoCo's EGL
     env = gym.make(env_id, render_mode="rgb_array")
     actor = make_actor(policy, np.random.default_rng(seed), env.action_space)
+    transform = frozen_transform(policy)
     obs, _ = env.reset(seed=seed)
     frames: list[np.ndarray] = [np.asarray(env.render())]
     total = 0.0
     for _ in range(max_frames):
-        _, env_action = actor.act(np.asarray(obs, dtype=np.float32)[None], deterministic=True)
+        x = np.asarray(obs, dtype=np.float32)[None]
+        _, env_action = actor.act(x if transform is None else transform(x), deterministic=True)
         obs, reward, terminated, truncated, _ = env.step(env_action[0])
         total += float(reward)
         frames.append(np.asarray(env.render()))
@@ -74,7 +94,18 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
     envs = make_env(config["env"], 1)
     policy = policy_for(config, envs.single_observation_space, envs.single_action_space)
     envs.close()
-    load_modules(run_dir / MODEL_FILE, {"policy": policy})
+    tensors = load_modules(run_dir / MODEL_FILE, {"policy": policy})
+    if config.get("normalize_obs"):
+        from rlfoundations.normalization import ObservationNormalizer
+
+        stats = {k[len("obs_norm."):]: v.numpy() for k, v in tensors.items()
+                 if k.startswith("obs_norm.")}
+        if not stats:
+            raise ValueError(f"{run_dir / MODEL_FILE}: config.json says normalize_obs, but the "
+                             "model file holds no obs_norm statistics")
+        norm = ObservationNormalizer(policy.obs_dim, config.get("clip_obs", 10.0))
+        norm.load_state_dict(stats)
+        policy.obs_normalizer = norm.eval()
     if not all(bool(torch.isfinite(p).all()) for p in policy.parameters()):
         raise ValueError(f"{run_dir / MODEL_FILE}: the policy has non-finite weights (NaN or "
                          "inf): the run diverged; retrain with a smaller lr")

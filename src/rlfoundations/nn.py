@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from rlfoundations.normalization import ObservationNormalizer
+
 LOG_2PI = math.log(2.0 * math.pi)
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
@@ -52,6 +54,8 @@ class CategoricalPolicy(nn.Module):
     """
 
     discrete = True
+    obs_normalizer: ObservationNormalizer | None = None
+    """Set when the policy was trained on normalized observations (settings normalize_obs)."""
 
     def __init__(self, obs_dim: int, n_actions: int, hidden: Sequence[int] = (64, 64),
                  activation: str = "relu"):
@@ -97,6 +101,8 @@ class GaussianPolicy(nn.Module):
     """
 
     discrete = False
+    obs_normalizer: ObservationNormalizer | None = None
+    """Set when the policy was trained on normalized observations (settings normalize_obs)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (64,),
                  activation: str = "relu", log_std_init: float = 0.0):

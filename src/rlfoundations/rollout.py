@@ -12,6 +12,7 @@ episode bootstraps from, V(s_T).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -62,12 +63,16 @@ class Collector:
 
     ``episodes()``: every env plays one whole episode from a fresh reset (REINFORCE);
     ``steps(T)``: T steps of every env, carrying episodes over between calls (A2C, PPO).
-    The first reset of the envs uses ``seed``.
+    The first reset of the envs uses ``seed``. ``transform`` (obs (..., obs_dim) -> the
+    same) is applied to every observation as the envs return it, before the actor sees it
+    and the batch stores it: observation normalization (``normalization``).
     """
 
     def __init__(self, envs: VectorEnv, actor, seed: int | None = None,
-                 max_episode_steps: int = 100_000):
+                 max_episode_steps: int = 100_000,
+                 transform: Callable[[np.ndarray], np.ndarray] | None = None):
         self.envs, self.actor, self.seed = envs, actor, seed
+        self.transform = transform
         self.n = envs.num_envs
         self.max_episode_steps = int(max_episode_steps)
         self._obs: np.ndarray | None = None
@@ -81,7 +86,12 @@ class Collector:
         self._after_done[:] = False
         self._ep_return[:] = 0.0
         self._ep_length[:] = 0
-        return np.asarray(obs, dtype=np.float32)
+        return self._seen(obs)
+
+    def _seen(self, obs) -> np.ndarray:
+        """An observation as the envs returned it, transformed, float32."""
+        obs = np.asarray(obs, dtype=np.float32)
+        return obs if self.transform is None else np.asarray(self.transform(obs), np.float32)
 
     def _alloc(self, T: int, obs: np.ndarray, action: np.ndarray):
         n = self.n
@@ -114,6 +124,7 @@ class Collector:
                 obs_b, act_b, rew_b, term_b, trunc_b, valid_b = bufs
             obs_b[t], act_b[t], valid_b[t] = obs, act, active
             obs, rew_b[t], term_b[t], trunc_b[t], _ = self.envs.step(env_act)
+            obs = self._seen(obs)
             active &= ~(term_b[t] | trunc_b[t])
             t += 1
             if not active.any():
@@ -143,6 +154,7 @@ class Collector:
         assert isinstance(self.envs, SerialVectorEnv)
         env = self.envs.envs[0]
         obs, _ = env.reset(seed=self.seed)
+        obs = self._seen(obs)
         self.seed, self._obs = None, None
         cap = self.max_episode_steps
         obs_b = np.empty((min(cap, 1024) + 1, 1, *np.shape(obs)), np.float32)
@@ -155,6 +167,7 @@ class Collector:
             obs_b[t, 0] = obs
             a, env_a = self.actor.act(obs_b[t], deterministic)
             obs, r, terminated, truncated, _ = env.step(env_a[0])
+            obs = self._seen(obs)
             actions.append(a[0])
             rewards.append(r)
             t += 1
@@ -178,7 +191,7 @@ class Collector:
             valid = ~self._after_done
             obs_b[t], act_b[t], valid_b[t] = obs, act, valid
             obs, r, term, trunc, _ = self.envs.step(env_act)
-            obs = np.asarray(obs, dtype=np.float32)
+            obs = self._seen(obs)
             rew_b[t], term_b[t], trunc_b[t] = r, term, trunc
             self._ep_return += np.where(valid, r, 0.0)
             self._ep_length += valid

@@ -127,8 +127,10 @@ def _parse(v: str):
             return v
 
 
-def save_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
-    """All parameters of ``modules`` in one safetensors file, keys "<module>.<param>".
+def save_modules(path: str | Path, modules: dict[str, torch.nn.Module],
+                 extra: dict[str, torch.Tensor] | None = None) -> None:
+    """All parameters of ``modules`` in one safetensors file, keys "<module>.<param>", plus
+    ``extra`` tensors (e.g. "obs_norm.mean": the observation normalizer's statistics).
 
     Shared tensors (a shared trunk) are stored under each name as separate copies.
     """
@@ -136,11 +138,14 @@ def save_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
 
     tensors = {f"{name}.{k}": v.detach().clone().contiguous()
                for name, m in modules.items() for k, v in m.state_dict().items()}
+    tensors |= {k: v.detach().clone().contiguous() for k, v in (extra or {}).items()}
     atomic_write(path, st_save(tensors))
 
 
-def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
-    """Load parameters saved by ``save_modules`` into ``modules`` (strict)."""
+def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]
+                 ) -> dict[str, torch.Tensor]:
+    """Load parameters saved by ``save_modules`` into ``modules`` (strict); returns every
+    tensor of the file (the extras too)."""
     from safetensors.torch import load as st_load
 
     path = Path(path)
@@ -160,3 +165,4 @@ def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]) -> None:
             raise ValueError(f"{path}: the {name} parameters do not match the network that "
                              f"config.json describes ({' '.join(first[1:2]) or first[0]})"
                              ) from None
+    return tensors

@@ -95,6 +95,16 @@ class TrainSettings:
     """Weight of the entropy bonus."""
     reward_scale: Positive = 1.0
     """Multiply rewards by this for learning (values, advantages); logged returns stay raw."""
+    normalize_obs: bool = False
+    """Normalize observations by their running mean and variance (clipped to +-clip_obs),
+    frozen at evaluation and saved with the model (Stable-Baselines3's VecNormalize)."""
+    clip_obs: Positive = 10.0
+    """Clip normalized observations to +-this."""
+    normalize_reward: bool = False
+    """Scale rewards for learning by the running std of the discounted return (VecNormalize,
+    CleanRL's NormalizeReward; replaces reward_scale); logged returns stay raw."""
+    clip_reward: Positive = 10.0
+    """Clip scaled rewards to +-this."""
     eval_every: NonNegativeInt = 4096
     """Evaluate every this many env steps (0: only at the end)."""
     eval_episodes: Count = 20

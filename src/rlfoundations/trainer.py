@@ -28,7 +28,7 @@ from rlfoundations import __version__, checkpoint
 from rlfoundations.algos import ALGORITHMS, Algorithm
 from rlfoundations.checkpoint import CHECKPOINT_FILE
 from rlfoundations.envs import check_env_id, make_env, rng_states, set_rng_states
-from rlfoundations.evaluate import Evaluator
+from rlfoundations.evaluate import Evaluator, model_extras
 from rlfoundations.rollout import Collector
 from rlfoundations.runs import (
     MODEL_FILE,
@@ -123,7 +123,8 @@ class Trainer:
             s, self.envs.single_observation_space, self.envs.single_action_space, rng)
         spec = check_env_id(s.env)
         self.collector = Collector(self.envs, self.agent.actor, s.seed,
-                                   spec.max_episode_steps or 100_000)
+                                   spec.max_episode_steps or 100_000,
+                                   transform=getattr(self.agent, "obs_normalizer", None))
         self.evaluator = Evaluator(self.agent.policy, s.env, s.eval_episodes, s.seed + 10_000)
         columns = EPISODE_COLUMNS + ["update", *self.agent.metrics] + EVAL_COLUMNS
         self.log = ProgressLog(self.run_dir / "progress.csv" if self.run_dir else None, columns)
@@ -330,7 +331,8 @@ class Trainer:
         if self.run_dir:
             summary["run_dir"] = str(self.run_dir)
             self.log.flush()
-            save_modules(self.run_dir / MODEL_FILE, self.agent.modules())
+            save_modules(self.run_dir / MODEL_FILE, self.agent.modules(),
+                         model_extras(self.agent.policy))
             if st.diverged_at is None and error is None:
                 self._checkpoint()
             write_json(self.run_dir / "summary.json", summary)

@@ -28,6 +28,7 @@ from torch import nn
 
 from rlfoundations.advantages import gae
 from rlfoundations.nn import Actor, Policy, make_actor, orthogonal_init, policy_for, value_for
+from rlfoundations.normalization import ObservationNormalizer, RewardScaler
 from rlfoundations.rollout import Batch, Collector, concat_envs
 from rlfoundations.settings import ActorCriticSettings, ReinforceSettings, TrainSettings
 
@@ -144,6 +145,12 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
             groups.append({"params": value_params, "lr": vf_lr, "initial_lr": vf_lr})
         self.optimizer = adam(groups)
         self.actor = make_actor(self.policy, rng, action_space)
+        self.obs_normalizer = self.reward_scaler = None
+        if s.normalize_obs:  # the policy carries it: evaluation and saved runs use it too
+            self.obs_normalizer = ObservationNormalizer(self.policy.obs_dim, s.clip_obs)
+            self.policy.obs_normalizer = self.obs_normalizer
+        if s.normalize_reward:
+            self.reward_scaler = RewardScaler(s.num_envs, s.gamma, s.clip_reward)
         # Minibatch shuffling (fixed-length rollouts): drawn first from rng, before any action
         # noise, so a seed gives the same run as before this base class existed.
         self.generator = (torch.Generator().manual_seed(int(rng.integers(2**62)))
@@ -204,7 +211,11 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
             v = np.zeros(batch.obs.shape[:2])
         else:
             v = values_of(self.value, batch.obs)
-        rewards = batch.rewards * self.s.reward_scale
+        if self.reward_scaler is not None:  # r / std(discounted return), step by step
+            done = batch.terminated | batch.truncated
+            rewards = self.reward_scaler.scale_rollout(batch.rewards, done, batch.valid)
+        else:
+            rewards = batch.rewards * self.s.reward_scale
         advantages, returns = gae(rewards, v[:-1], v[1:], batch.terminated, batch.truncated,
                                   self.s.gamma, gae_lambda, batch.valid)
         return advantages, returns, v[:-1]
@@ -233,6 +244,10 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         actor_state, block = self.actor.rng_state()
         if block is not None:
             tensors["actor.noise_block"] = torch.from_numpy(block)
+        for name, norm in (("obs_norm", self.obs_normalizer), ("reward_norm", self.reward_scaler)):
+            if norm is not None:
+                for key, value in norm.state_dict().items():
+                    tensors[f"{name}.{key}"] = torch.from_numpy(np.asarray(value))
         groups = [{k: list(v) if isinstance(v, tuple) else v for k, v in g.items()}
                   for g in opt["param_groups"]]
         state = {"optimizer_groups": groups, "env_steps": self.env_steps,
@@ -256,6 +271,10 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         self.optimizer.load_state_dict({"state": per_param, "param_groups": groups})
         if self.generator is not None:
             self.generator.set_state(tensors["rng.minibatch"])
+        for name, norm in (("obs_norm", self.obs_normalizer), ("reward_norm", self.reward_scaler)):
+            if norm is not None:
+                norm.load_state_dict({k[len(name) + 1:]: v.numpy() for k, v in tensors.items()
+                                      if k.startswith(name + ".")})
         block = tensors.get("actor.noise_block")
         self.actor.set_rng_state(state["actor"], None if block is None else block.numpy())
         self.env_steps, self.episodes = int(state["env_steps"]), int(state["episodes"])

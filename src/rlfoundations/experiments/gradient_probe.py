@@ -30,6 +30,7 @@ import torch
 
 from rlfoundations.advantages import discounted_cumsum
 from rlfoundations.envs import check_env_id, make_env
+from rlfoundations.evaluate import frozen_transform
 from rlfoundations.nn import Policy, make_actor, make_policy
 from rlfoundations.rollout import Collector
 
@@ -92,7 +93,8 @@ def probe(env: str = "CartPole-v1", episodes: int = 64, seed: int = 0, gamma: fl
         torch.manual_seed(seed)
         policy = make_policy(envs.single_observation_space, envs.single_action_space)
     actor = make_actor(policy, np.random.default_rng(seed), envs.single_action_space)
-    batch = Collector(envs, actor, seed, check_env_id(env).max_episode_steps or 1000).episodes()
+    batch = Collector(envs, actor, seed, check_env_id(env).max_episode_steps or 1000,
+                      transform=frozen_transform(policy)).episodes()
     envs.close()
     results = {}
     for name, w in weights(batch.rewards, batch.valid, gamma).items():
