@@ -72,3 +72,12 @@ def test_eval_and_gif_of_a_normalized_mujoco_run(tmp_path, capsys):
     policy, _ = load_policy(run)
     _, ret = record_gif(policy, "InvertedPendulum-v5", tmp_path / "b.gif", max_frames=20)
     assert ret > 0
+
+
+def test_lessons_gaussian_reinforce_solves_inverted_pendulum_from_its_preset():
+    """Exercise 3 on a robot: the Gaussian REINFORCE (value baseline, normalized
+    observations; presets/reinforce.json) reaches a 10-episode evaluation of 950 (the
+    maximum is 1000). Seed 0 solves at 11.6k env steps; the budget is its 6000 episodes."""
+    r = train("reinforce", env="InvertedPendulum-v5", seed=0, stop_when_solved=True,
+              save=False, quiet=True)
+    assert r["solved"] and r["final_eval_mean"] >= 950, r

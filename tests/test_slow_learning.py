@@ -46,3 +46,12 @@ def test_reinforce_pendulum_improves():
 def test_a2c_pendulum_improves():
     r = train("a2c", env="Pendulum-v1", seed=0, save=False, quiet=True)
     assert r["final_eval_mean"] > -900, r
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_reinforce_inverted_pendulum_every_seed(seed):
+    pytest.importorskip("mujoco")
+    r = train("reinforce", env="InvertedPendulum-v5", seed=seed, stop_when_solved=True,
+              save=False, quiet=True)
+    assert r["solved"], r
