@@ -1,17 +1,26 @@
-"""Learning curves: raw episode returns and their moving average (the lesson's plot)."""
+"""Learning curves: raw episode returns and their moving average (the lesson's plot).
+
+Figures are built as ``matplotlib.figure.Figure`` objects, never through pyplot, so
+importing this module leaves pyplot's backend alone: a notebook's inline plots keep
+working after ``train()`` has written its ``learning_curve.png``, and no GUI window opens.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import matplotlib.ticker
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import matplotlib.ticker  # noqa: E402
-import numpy as np  # noqa: E402
+from rlfoundations.runs import atomic_write
 
-from rlfoundations.runs import atomic_write  # noqa: E402
+
+def new_figure(nrows: int = 1, ncols: int = 1, **kwargs):
+    """(fig, axes) as pyplot's subplots gives them, without pyplot (no backend, no state)."""
+    fig_kw = {k: kwargs.pop(k) for k in ("figsize", "layout") if k in kwargs}
+    fig = Figure(**fig_kw)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
 
 
 def moving_average(x, window: int = 50) -> np.ndarray:
@@ -26,12 +35,11 @@ def moving_average(x, window: int = 50) -> np.ndarray:
 
 
 def save_figure(fig, path: str | Path) -> Path:
-    """Write ``fig`` as a PNG, atomically, and close it."""
+    """Write ``fig`` as a PNG, atomically."""
     import io
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
     atomic_write(path, buf.getvalue())
     return Path(path)
 
@@ -40,7 +48,7 @@ def learning_curve(returns, path: str | Path, window: int = 50, title: str = "",
                    target: float | None = None, evals=()) -> Path:
     """Raw returns (faint) and their ``window``-episode moving average, per episode;
     ``evals``: (episode, mean) of the deterministic evaluations, drawn as points."""
-    fig, ax = plt.subplots(figsize=(10, 4))
+    fig, ax = new_figure(figsize=(10, 4))
     ax.plot(returns, alpha=0.3, label="Raw")
     ax.plot(moving_average(returns, window), label=f"{window}-episode average")
     if len(evals):
@@ -58,7 +66,7 @@ def learning_curve(returns, path: str | Path, window: int = 50, title: str = "",
 def overlay(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
             window: int = 50, xlabel: str = "Env steps", title: str = "") -> Path:
     """Moving averages of several runs on one axis: {label: (x, returns)}."""
-    fig, ax = plt.subplots(figsize=(10, 4))
+    fig, ax = new_figure(figsize=(10, 4))
     for label, (x, returns) in curves.items():
         ax.plot(x, moving_average(returns, window), label=label)
     ax.set_xlabel(xlabel)
@@ -74,7 +82,7 @@ def value_plot(V, path: str | Path, title: str = "", grid: tuple[int, int] | Non
     the cells) or as bars; with ``trace`` (k+1, S), V_k against k beside it."""
     V = np.asarray(V, dtype=float)
     panels = 2 if trace is not None else 1
-    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels + 1, 4.5), squeeze=False,
+    fig, axes = new_figure(1, panels, figsize=(5.5 * panels + 1, 4.5), squeeze=False,
                              layout="constrained")
     ax = axes[0, 0]
     if grid is not None:

@@ -103,9 +103,9 @@ def run(s: VarianceSettings, progress: bool = True) -> dict:
 
 
 def plot(curves: dict[str, np.ndarray], path: Path, window: int, env: str) -> None:
-    from rlfoundations.plots import moving_average, plt, save_figure
+    from rlfoundations.plots import moving_average, new_figure, save_figure
 
-    fig, ax = plt.subplots(figsize=(10, 4.5))
+    fig, ax = new_figure(figsize=(10, 4.5))
     for (arm, runs), color in zip(curves.items(), ("C0", "C3"), strict=False):
         smooth = np.array([moving_average(r, window) for r in runs])
         for r in smooth:
