@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 # instead of downloading a CUDA build of several GB; the package metadata keeps a range.
 TORCH  := torch==2.13.0
 
-.PHONY: demo test test-slow lint bench bench-rl clean
+.PHONY: demo test test-slow lint docs notebooks bench bench-rl clean
 
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
@@ -29,10 +29,21 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/rlf demo
 
 lint: $(VENV)/.installed-dev
-	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff check src tests benchmarks notebooks docs/hooks.py
 
+# pytest executes the notebooks (tests/test_notebooks.py); the strict site build then
+# renders the executed copies they left in build/notebooks/.
 test: lint
 	$(PY) -m pytest -q -n 2
+	$(VENV)/bin/mkdocs build --strict -q
+
+# The documentation site, into site/ (executes the notebooks whose copy is stale).
+docs: $(VENV)/.installed-dev
+	$(VENV)/bin/mkdocs build --strict
+
+# Execute the notebooks (stale ones only) into build/notebooks/, with timings.
+notebooks: $(VENV)/.installed-dev
+	$(PY) notebooks/execute.py
 
 test-slow: $(VENV)/.installed-dev
 	$(PY) -m pytest -q -n 2 -m slow
@@ -45,4 +56,4 @@ bench-rl: $(VENV)/.installed-bench
 	$(PY) benchmarks/vs_sb3.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache build site
