@@ -29,7 +29,7 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/rlf demo
 
 lint: $(VENV)/.installed-dev
-	$(VENV)/bin/ruff check src tests benchmarks notebooks docs/hooks.py
+	$(VENV)/bin/ruff check src tests benchmarks notebooks docs
 
 # pytest executes the notebooks (tests/test_notebooks.py); the strict site build then
 # renders the executed copies they left in build/notebooks/.

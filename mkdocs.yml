@@ -6,6 +6,7 @@ docs_dir: docs
 site_dir: site
 exclude_docs: |
   hooks.py
+  griffe_docstrings.py
 
 theme:
   name: material
@@ -32,6 +33,7 @@ plugins:
   - search
   - mkdocs-jupyter:
       include: ["notebooks/*.ipynb"]
+      no_prompt: true
       execute: false        # docs/hooks.py hands over notebooks already executed
       allow_errors: false
       cache: false
@@ -42,7 +44,10 @@ plugins:
         python:
           paths: [src]
           options:
-            docstring_style: numpy
+            # The docstrings are plain text; docs/griffe_docstrings.py keeps their layout.
+            extensions:
+              - docs/griffe_docstrings.py:PlainTextDocstrings
+            docstring_style: null
             show_source: true
             show_root_heading: true
             show_root_full_path: true
@@ -69,6 +74,9 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.inlinehilite
   - pymdownx.superfences
+
+extra_css:
+  - stylesheets/extra.css
 
 extra_javascript:
   - javascripts/mathjax.js

@@ -1,5 +1,5 @@
-// MathJax 3 for pymdownx.arithmatex (generic mode): typeset only what arithmatex marked,
-// and the $...$ of the notebooks' markdown cells; re-typeset after Material's instant loads.
+// MathJax 3 for pymdownx.arithmatex (generic mode, \(...\) and \[...\]) and for the $...$ of
+// the notebooks' markdown cells; code (pre, code) is skipped, as by default.
 window.MathJax = {
   tex: {
     inlineMath: [["\\(", "\\)"], ["$", "$"]],
@@ -7,18 +7,5 @@ window.MathJax = {
     processEscapes: true,
     processEnvironments: true,
   },
-  options: {
-    ignoreHtmlClass: "highlight|jp-InputArea|jp-OutputArea-output",
-  },
 };
 
-if (typeof document$ !== "undefined") {
-  document$.subscribe(() => {
-    if (window.MathJax.typesetPromise) {
-      MathJax.startup.output.clearCache();
-      MathJax.typesetClear();
-      MathJax.texReset();
-      MathJax.typesetPromise();
-    }
-  });
-}
