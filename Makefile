@@ -5,6 +5,8 @@ PY     := $(VENV)/bin/python
 # torch is installed first, pinned, so pip takes the CPU build on this machine's disk
 # instead of downloading a CUDA build of several GB; the package metadata keeps a range.
 TORCH  := torch==2.13.0
+# Material for MkDocs prints a banner about MkDocs 2 on every build; keep the output quiet.
+export NO_MKDOCS_2_WARNING := 1
 
 .PHONY: demo test test-slow lint docs notebooks bench bench-rl clean
 
