@@ -5,8 +5,10 @@ PY     := $(VENV)/bin/python
 # torch is installed first, pinned, so pip takes the CPU build on this machine's disk
 # instead of downloading a CUDA build of several GB; the package metadata keeps a range.
 TORCH  := torch==2.13.0
+# Material for MkDocs prints a banner about MkDocs 2 on every build; keep the output quiet.
+export NO_MKDOCS_2_WARNING := 1
 
-.PHONY: demo test test-slow lint typecheck bench bench-rl clean
+.PHONY: demo test test-slow lint typecheck docs notebooks bench bench-rl clean
 
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
@@ -29,13 +31,24 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/rlf demo
 
 lint: $(VENV)/.installed-dev
-	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff check src tests benchmarks notebooks docs
 
 typecheck: $(VENV)/.installed-dev
 	$(VENV)/bin/mypy
 
+# pytest executes the notebooks (tests/test_notebooks.py); the strict site build then
+# renders the executed copies they left in build/notebooks/.
 test: lint typecheck
 	$(PY) -m pytest -q -n 2
+	$(VENV)/bin/mkdocs build --strict -q
+
+# The documentation site, into site/ (executes the notebooks whose copy is stale).
+docs: $(VENV)/.installed-dev
+	$(VENV)/bin/mkdocs build --strict
+
+# Execute the notebooks (stale ones only) into build/notebooks/, with timings.
+notebooks: $(VENV)/.installed-dev
+	$(PY) notebooks/execute.py
 
 test-slow: $(VENV)/.installed-dev
 	$(PY) -m pytest -q -n 2 -m slow
@@ -48,4 +61,4 @@ bench-rl: $(VENV)/.installed-bench
 	$(PY) benchmarks/vs_sb3.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache build site
