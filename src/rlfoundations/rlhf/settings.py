@@ -1,0 +1,148 @@
+"""Settings of the RLHF miniature (``rlf rlhf``), free of torch so ``--help`` stays fast.
+
+One dataclass drives the four stages, in order: the language and pi_ref's pretraining,
+the gold labeller's Bradley-Terry pairs, the reward model r_phi, and RL fine-tuning of
+pi_theta on the token MDP. TRL's names for the same knobs, where it has them: ``beta``
+(``kl_coef``), ``k`` (``rloo_k`` / ``num_generations``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from rlfoundations.settings import require
+
+
+@dataclass
+class RLHFSettings:
+    """RLHF in miniature: pretrain pi_ref, label pairs with a hidden gold score, fit a reward
+    model, then fine-tune with REINFORCE (or a PPO-clip update) against r_phi - beta KL."""
+
+    seed: int = 0
+    """Seed of everything: the corpus, pi_ref, the labels, r_phi and the fine-tuning."""
+    # -- the language
+    vocab: int = 24
+    """Content tokens of the language (plus one EOS token and n_prompts prompt tokens)."""
+    n_prompts: int = 4
+    """Prompt tokens; a prompt picks the distribution of the first content token."""
+    mean_len: float = 8.0
+    """Length (content tokens) at which the grammar's stop probability reaches 1/2."""
+    max_len: int = 24
+    """Most tokens in a completion; one that reaches it without EOS is truncated there."""
+    language_seed: int = 1234
+    """Seed of the grammar itself (its transitions and which tokens are good or bad), kept
+    apart from seed so that all seeds learn the same language and the same gold score."""
+    # -- pi_ref
+    corpus_size: int = 4000
+    """Sequences in the pretraining corpus."""
+    embed: int = 32
+    """Token embedding size of the GRU language model (and of r_phi)."""
+    hidden: int = 64
+    """GRU hidden size."""
+    pretrain_epochs: int = 6
+    """Passes of maximum-likelihood pretraining over the corpus."""
+    pretrain_lr: float = 3e-3
+    """Adam learning rate of pretraining."""
+    batch_size: int = 128
+    """Minibatch of pretraining and reward-model training."""
+    # -- the humans
+    pairs: int = 2000
+    """Preference pairs (two samples of pi_ref for one prompt) to train r_phi on."""
+    heldout_pairs: int = 1000
+    """Held-out pairs to measure r_phi's accuracy on."""
+    label_noise: float = 0.5
+    """Bradley-Terry temperature of the labeller: P(y_a preferred) = sigma((g_a - g_b) /
+    label_noise), g the gold score (0: always the higher gold score, ties by coin)."""
+    # -- r_phi
+    rm_epochs: int = 8
+    """Passes of Bradley-Terry training over the pairs."""
+    rm_lr: float = 2e-3
+    """Adam learning rate of the reward model."""
+    # -- RL fine-tuning
+    steps: int = 150
+    """Policy updates."""
+    prompts_per_step: int = 16
+    """Prompts per update."""
+    k: int = 4
+    """Completions sampled per prompt (TRL: rloo_k, num_generations)."""
+    beta: float = 0.05
+    """KL coefficient: per-token reward -beta k(a_t, s_t) (TRL: beta, kl_coef)."""
+    kl_estimator: Literal["k1", "k3"] = "k1"
+    """Per-token KL estimator in the reward: k1 = log pi_theta/pi_ref (unbiased gradient
+    with REINFORCE), k3 = (rho - 1) - log rho, rho = pi_ref/pi_theta (lower variance, >= 0,
+    but its score-function gradient is biased)."""
+    baseline: Literal["none", "mean", "rloo"] = "rloo"
+    """b subtracted from G_t: nothing, the batch's mean return, or the mean return of the
+    other k - 1 completions of the same prompt (RLOO, leave-one-out)."""
+    update: Literal["reinforce", "ppo"] = "reinforce"
+    """reinforce: one gradient step per batch, the lesson's loss; ppo: ppo_epochs steps on
+    the clipped surrogate (rlfoundations.algos.ppo.clipped_surrogate), same advantages."""
+    ppo_epochs: int = 4
+    """ppo: gradient steps per batch."""
+    clip_range: float = 0.2
+    """ppo: eps of the clipped ratio."""
+    lr: float = 3e-4
+    """Adam learning rate of pi_theta."""
+    gamma: float = 1.0
+    """Discount of the token MDP (1: the return is the whole completion's reward)."""
+    max_grad_norm: float | None = 1.0
+    """Clip the policy gradient's global norm (None: no clipping)."""
+    # -- measurement and files
+    eval_samples: int = 512
+    """Completions of pi_ref and of the final pi_theta scored before and after."""
+    probe_sequences: int = 128
+    """Sequences (prompts x k) at which the gradient variance of each baseline is measured,
+    at pi_ref and at the final pi_theta (0: skip)."""
+    temperature: float = 1.0
+    """Sampling temperature of the samples written before and after (training samples at 1:
+    the KL is that of the policy itself)."""
+    run_dir: str | None = None
+    """Write the run here (default: runs_root/rlhf-s<seed>-<time>)."""
+    runs_root: str = "runs"
+    """Parent folder of the default run directory."""
+    save: bool = True
+    """Write the run directory (config, progress, summary, models, plots, samples)."""
+    quiet: bool = False
+    """No progress bar."""
+    torch_threads: int = 1
+    """torch intra-op threads (one is fastest for these tiny models here)."""
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first setting out of range."""
+        require(self, ">= 1", "vocab", "n_prompts", "corpus_size", "embed", "hidden",
+                "pretrain_epochs", "batch_size", "pairs", "heldout_pairs", "rm_epochs",
+                "steps", "prompts_per_step", "k", "ppo_epochs", "eval_samples",
+                "torch_threads")
+        require(self, "> 0", "mean_len", "pretrain_lr", "rm_lr", "lr", "clip_range",
+                "temperature", "max_grad_norm")
+        require(self, ">= 0", "label_noise", "beta", "probe_sequences")
+        if self.max_len < 2:
+            raise ValueError(f"max_len must be >= 2, got {self.max_len}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        if self.vocab < 8:
+            raise ValueError(f"vocab must be >= 8 (4 good and 4 bad tokens), got {self.vocab}")
+        if self.baseline == "rloo" and self.k < 2:
+            raise ValueError(f"k must be >= 2 for baseline 'rloo' (leave-one-out), got {self.k}")
+
+
+@dataclass
+class SweepSettings:
+    """The beta sweep: for each seed, one pi_ref and one r_phi, then one fine-tuning per beta;
+    proxy and gold against KL, to look for reward-model over-optimization (Gao et al. 2022)."""
+
+    betas: tuple[float, ...] = (0.0, 0.01, 0.03, 0.1, 0.3)
+    """KL coefficients to fine-tune with (include 0: no penalty at all)."""
+    seeds: int = 5
+    """Seeds 0 .. seeds-1."""
+    out: str = "runs/rlhf-sweep"
+    """Folder of the sweep: sweep.json, sweep.png and one run folder per (seed, beta)."""
+    base: RLHFSettings = field(default_factory=RLHFSettings)
+    """Settings shared by every run (beta and seed are set by the sweep)."""
+
+    def validate(self) -> None:
+        require(self, ">= 1", "seeds")
+        if not self.betas or any(b < 0 for b in self.betas):
+            raise ValueError(f"betas must be one or more values >= 0, got {list(self.betas)}")
+        self.base.validate()
