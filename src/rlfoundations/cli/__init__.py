@@ -35,6 +35,9 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
         "measure the variance of policy-gradient estimators"),
     ("sweep",): ("rlfoundations.cli.experiment:sweep_main",
                  "a grid of settings x seeds, local or on Ray"),
+    ("rlhf",): ("rlfoundations.cli.rlhf:main", "exercise 4: RLHF in miniature, end to end"),
+    ("rlhf", "sweep"): ("rlfoundations.cli.rlhf:sweep_main",
+                        "exercise 4: the beta sweep (reward-model over-optimization)"),
 }
 
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError)

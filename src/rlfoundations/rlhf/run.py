@@ -84,6 +84,11 @@ def prepare(s: RLHFSettings, progress=None) -> Prepared:
 
 def run(s: RLHFSettings, prepared: Prepared | None = None) -> dict:
     """Stages 1-4 (1-3 taken from ``prepared`` if given); the summary dict."""
+    return execute(s, prepared)[0]
+
+
+def execute(s: RLHFSettings, prepared: Prepared | None = None) -> tuple[dict, list[dict]]:
+    """``run``, also returning the fine-tuning's per-update rows (as in progress.csv)."""
     s.validate()
     torch.set_num_threads(s.torch_threads)
     t_start = time.perf_counter()
@@ -149,7 +154,7 @@ def run(s: RLHFSettings, prepared: Prepared | None = None) -> dict:
                               f"seed {s.seed}")
         summary["run_dir"] = str(run_dir)
         write_json(run_dir / "summary.json", summary)
-    return summary
+    return summary, updates
 
 
 def _samples(tuner: Finetuner, s: RLHFSettings, who: str) -> str:

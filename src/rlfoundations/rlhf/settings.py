@@ -138,8 +138,10 @@ class SweepSettings:
     """Seeds 0 .. seeds-1."""
     out: str = "runs/rlhf-sweep"
     """Folder of the sweep: sweep.json, sweep.png and one run folder per (seed, beta)."""
-    base: RLHFSettings = field(default_factory=RLHFSettings)
-    """Settings shared by every run (beta and seed are set by the sweep)."""
+    base: RLHFSettings = field(default_factory=lambda: RLHFSettings(
+        steps=300, probe_sequences=0, quiet=True))
+    """Settings shared by every run (beta, seed and run_dir are set by the sweep); by
+    default twice ``rlf rlhf``'s steps, to see where each beta goes, and no variance probe."""
 
     def validate(self) -> None:
         require(self, ">= 1", "seeds")
