@@ -31,11 +31,11 @@ TINY = RLHFSettings(corpus_size=1500, pretrain_epochs=4, pairs=800, heldout_pair
 
 
 def test_bradley_terry_loss_by_hand():
-    r_w, r_l = torch.tensor([2.0, 0.0, -1.0]), torch.tensor([0.0, 0.0, 1.0])
-    # -log sigma(2) = log(1 + e^-2), -log sigma(0) = log 2, -log sigma(-2) = log(1 + e^2)
-    want = (math.log1p(math.exp(-2)) + math.log(2) + math.log1p(math.exp(2))) / 3
+    r_w, r_l = torch.tensor([2.0, 0.0, 0.5]), torch.tensor([0.0, 0.0, 1.0])
+    # -log sigma(2) = log(1 + e^-2), -log sigma(0) = log 2, -log sigma(-0.5) = log(1 + e^0.5)
+    want = (math.log1p(math.exp(-2)) + math.log(2) + math.log1p(math.exp(0.5))) / 3
+    assert want == pytest.approx(0.5981, abs=1e-4)
     assert bradley_terry_loss(r_w, r_l).item() == pytest.approx(want, rel=1e-6)
-    assert want == pytest.approx(0.9823, abs=1e-4)
 
 
 def test_bradley_terry_labels_follow_sigma_of_the_gold_gap():
