@@ -49,6 +49,18 @@ def atomic_write(path: str | Path, data: bytes | str) -> None:
         raise
 
 
+def fresh_dir(root: str | Path, name: str) -> Path:
+    """``root/<name>-<YYYYmmdd-HHMMSS>``, with -2, -3, ... appended while that exists."""
+    import time
+
+    base = Path(root) / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    path, k = base, 1
+    while path.exists():
+        k += 1
+        path = base.with_name(f"{base.name}-{k}")
+    return path
+
+
 def clean_json(obj):
     """JSON has no NaN or inf: they become null."""
     if isinstance(obj, float) and not math.isfinite(obj):

@@ -33,7 +33,7 @@ from rlfoundations.rlhf.preferences import gold_score
 from rlfoundations.rlhf.pretrain import pretrain
 from rlfoundations.rlhf.reward_model import sample_pairs, score, train_reward_model
 from rlfoundations.rlhf.settings import RLHFSettings
-from rlfoundations.runs import ProgressLog, atomic_write, save_modules, write_json
+from rlfoundations.runs import ProgressLog, atomic_write, fresh_dir, save_modules, write_json
 
 COLUMNS = ["kind", "epoch", "nll", "loss", "step", "wall_s", "proxy", "gold", "kl", "kl_k1",
            "kl_k3", "kl_in_reward", "return", "length", "entropy", "grad_norm"]
@@ -177,14 +177,7 @@ def _samples(tuner: Finetuner, s: RLHFSettings, who: str) -> str:
 
 
 def _run_dir(s: RLHFSettings) -> Path:
-    if s.run_dir:
-        return Path(s.run_dir)
-    base = Path(s.runs_root) / f"rlhf-s{s.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    path, k = base, 1
-    while path.exists():
-        k += 1
-        path = base.with_name(f"{base.name}-{k}")
-    return path
+    return Path(s.run_dir) if s.run_dir else fresh_dir(s.runs_root, f"rlhf-s{s.seed}")
 
 
 class _Progress:

@@ -11,7 +11,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from rlfoundations.settings import require
+RULES = {"> 0": lambda v: v > 0, ">= 0": lambda v: v >= 0, ">= 1": lambda v: v >= 1}
+
+
+def require(obj, rule: str, *names: str) -> None:
+    """Each named setting of ``obj`` satisfies ``rule`` ("> 0", ">= 0" or ">= 1"); None passes.
+    Raises ValueError naming the first that does not. (Kept here, not shared with
+    ``rlfoundations.settings``, which is being rewritten around pydantic range types.)"""
+    for name in names:
+        value = getattr(obj, name)
+        if value is not None and not RULES[rule](value):
+            raise ValueError(f"{name} must be {rule}, got {value}")
 
 
 @dataclass
