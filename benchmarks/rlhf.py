@@ -7,7 +7,8 @@ baselines' gradient variance, and the beta sweep (reward-model over-optimization
    per seed, in a scratch folder; wall time of the whole command (python start included),
    and from its summary.json the gold score before and after, the KL, r_phi's accuracy and
    the gradient variance of each baseline at pi_ref and at the final pi_theta. One extra
-   run per seed with ``--torch-threads 2`` beside the default 1 (side by side).
+   run of seed 0 with ``--torch-threads 2`` right after the default 1 (side by side; on a
+   shared 2-core machine it was 4x to 9x slower, so only once).
 2. The baselines as training arms: for each seed one pi_ref and r_phi, then fine-tuning with
    baseline none, mean and rloo (default settings otherwise).
 3. The beta sweep (``rlf rlhf sweep``'s defaults), its plot copied to docs/img/rlhf_sweep.png.
@@ -19,7 +20,6 @@ import argparse
 import dataclasses
 import json
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -59,7 +59,7 @@ def part1(seeds: int, scratch: Path) -> dict:
     walls, walls2, summaries = [], [], []
     for seed in range(seeds):
         w, summary = timed_cli(seed, scratch)
-        w2, _ = timed_cli(seed, scratch, threads=2)
+        w2 = timed_cli(seed, scratch, threads=2)[0] if seed == 0 else float("nan")
         walls.append(w)
         walls2.append(w2)
         summaries.append(summary)
@@ -75,12 +75,12 @@ def part1(seeds: int, scratch: Path) -> dict:
               "  fine-tune s": [s["finetune_wall_s"] for s in summaries],
               "  in-process total s": [s["total_wall_s"] for s in summaries]}
     for name, xs in stages.items():
-        t.add_row(name, *(f"{x:.1f}" for x in xs), f"{statistics.median(xs):.1f}")
+        t.add_row(name, *(f"{x:.1f}" for x in xs), f"{np.nanmedian(xs):.1f}")
     console.print(t)
     before = [s["before"]["gold"] for s in summaries]
     after = [s["after"]["gold"] for s in summaries]
     t = Table(title="at the default settings (beta 0.05, RLOO k = 4, 150 updates); mean "
-              "[bootstrap 95% CI] over seeds", title_justify="left")
+              "\\[bootstrap 95% CI] over seeds", title_justify="left")
     for col in ("measure", "pi_ref", "pi_theta (after)"):
         t.add_column(col, justify="right")
     for key in ("proxy", "gold", "kl", "length"):
@@ -120,7 +120,7 @@ def part2(seeds: int) -> dict:
                            "kl": summary["after"]["kl"],
                            "grad_norm": float(np.mean([r["grad_norm"] for r in rows]))})
     t = Table(title=f"baselines as training arms (default settings), {seeds} seeds; mean "
-              "[95% CI]", title_justify="left")
+              "\\[95% CI]", title_justify="left")
     for col in ("baseline", "final proxy", "final gold", "final KL", "mean grad norm"):
         t.add_column(col, justify="right")
     for b, rs in out.items():
@@ -133,7 +133,7 @@ def part3(seeds: int, scratch: Path) -> dict:
     s = SweepSettings(seeds=seeds, out=str(scratch / "sweep"))
     result = sweep(s)
     t = Table(title=f"beta sweep: {seeds} seeds, {s.base.steps} updates, baseline "
-              f"{s.base.baseline}; mean [95% CI] over seeds", title_justify="left")
+              f"{s.base.baseline}; mean \\[95% CI] over seeds", title_justify="left")
     for col in ("beta", "final proxy", "final gold", "peak gold (training)", "final KL",
                 "final length"):
         t.add_column(col, justify="right")

@@ -62,7 +62,7 @@ def sweep_main(argv: list[str], prog: str) -> int:
 
     result = sweep(s, on_run)
     table = Table(title=f"beta sweep: {s.seeds} seeds, {s.base.steps} updates, "
-                  f"baseline {s.base.baseline}; mean [95% CI] over seeds")
+                  f"baseline {s.base.baseline}; mean \\[95% CI] over seeds")
     for col in ("beta", "final proxy", "final gold", "gold gain over pi_ref", "peak gold",
                 "final KL", "length"):
         table.add_column(col, justify="right")
