@@ -174,3 +174,13 @@ def test_cli_short_run_prints_json_line(tmp_path, capsys):
     assert {"proxy_before", "proxy_after", "gold_before", "gold_after", "kl_after",
             "rm_heldout_accuracy", "rm_gold_ceiling"} <= line.keys()
     assert (tmp_path / "r" / "training.png").is_file()
+
+
+def test_measuring_does_not_change_the_training(prepared):
+    """The evaluation and the variance probe draw from streams of their own."""
+    s = dataclasses.replace(TINY, steps=4, eval_samples=32, probe_sequences=0)
+    _, rows = execute(s, prepared)
+    _, rows_probed = execute(dataclasses.replace(s, eval_samples=64, probe_sequences=8),
+                             prepared)
+    assert [r["proxy"] for r in rows] == [r["proxy"] for r in rows_probed]
+    assert [r["loss"] for r in rows] == [r["loss"] for r in rows_probed]

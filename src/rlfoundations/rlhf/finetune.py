@@ -123,11 +123,17 @@ class Finetuner:
         for m in (ref, rm):
             m.requires_grad_(False)
 
-    def rollout(self, n_prompts: int, temperature: float = 1.0) -> Rollout:
+    def rollout(self, n_prompts: int, temperature: float = 1.0,
+                seed: int | None = None) -> Rollout:
+        """k completions of each of n_prompts prompts, from the training stream, or (``seed``)
+        from a stream of their own, so that measuring does not change the training."""
         lang, k = self.lang, self.s.k
-        prompts = torch.as_tensor(self.rng.integers(0, lang.n_prompts, n_prompts))
+        rng, gen = self.rng, self.gen
+        if seed is not None:
+            rng, gen = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+        prompts = torch.as_tensor(rng.integers(0, lang.n_prompts, n_prompts))
         prompts = prompts.repeat_interleave(k)
-        ys = self.policy.sample(prompts, lang.max_len, lang.eos, temperature, self.gen)
+        ys = self.policy.sample(prompts, lang.max_len, lang.eos, temperature, gen)
         n = lengths(ys.numpy(), lang.eos)
         p, c, nt, valid = as_tensors(prompts.numpy(), ys.numpy(), n)
         with torch.no_grad():
@@ -185,22 +191,23 @@ class Finetuner:
         return loss.item(), float(norm)
 
     @torch.no_grad()
-    def evaluate(self, n: int, temperature: float = 1.0) -> dict[str, float]:
-        """Mean proxy, gold, exact KL and length over ~n fresh completions of pi_theta."""
-        ro = self.rollout(max(n // self.s.k, 1), temperature)
+    def evaluate(self, n: int, seed: int, temperature: float = 1.0) -> dict[str, float]:
+        """Mean proxy, gold, exact KL and length over ~n completions of pi_theta, drawn
+        from ``seed`` (the same prompts and random stream before and after training)."""
+        ro = self.rollout(max(n // self.s.k, 1), temperature, seed)
         logp, logp_all = self.policy.log_probs(ro.prompts, ro.completions, ro.valid)
         kl = exact_kl(logp_all, ro.logp_ref_all, ro.valid).sum(1)
         return {"proxy": float(ro.proxy.mean()), "gold": float(ro.gold.mean()),
                 "kl": float(kl.mean()), "length": float(ro.n.float().mean())}
 
-    def gradient_variance(self, n: int) -> dict[str, dict[str, float]]:
+    def gradient_variance(self, n: int, seed: int) -> dict[str, dict[str, float]]:
         """Per-completion gradients g_i = grad sum_t log pi_theta(a_t|s_t) (G_t - b_i) of
         each baseline, at the current pi_theta on ~n completions, through
         ``experiments.gradient_probe.gradient_stats`` (mean norm, total and relative variance,
         mean cosine with the others' mean), as ``rlf experiment gradient-variance`` on CartPole.
         One backward pass per completion for sum_t log pi G_t and one for sum_t log pi; each
         baseline's g_i is their combination g_G - b_i g_1."""
-        ro = self.rollout(max(n // self.s.k, 2))
+        ro = self.rollout(max(n // self.s.k, 2), seed=seed)
         params = [p for p in self.policy.parameters()]
         logp, _ = self.policy.log_probs(ro.prompts, ro.completions, ro.valid)
         G, _, _ = self.advantages(ro, logp)

@@ -113,10 +113,10 @@ def execute(s: RLHFSettings, prepared: Prepared | None = None) -> tuple[dict, li
         policy.load_state_dict(ref.state_dict())
         tuner = Finetuner(policy, ref, prepared.rm, lang, s, np.random.default_rng(s.seed + 1),
                           torch.Generator().manual_seed(s.seed + 1))
-        before = tuner.evaluate(s.eval_samples)
+        before = tuner.evaluate(s.eval_samples, seed=s.seed + 1000)
         variance = {}
         if s.probe_sequences:
-            variance["at_ref"] = tuner.gradient_variance(s.probe_sequences)
+            variance["at_ref"] = tuner.gradient_variance(s.probe_sequences, s.seed + 2000)
         samples_before = _samples(tuner, s, "pi_ref")
         t_rl = time.perf_counter()
         for step in range(1, s.steps + 1):
@@ -124,9 +124,9 @@ def execute(s: RLHFSettings, prepared: Prepared | None = None) -> tuple[dict, li
             log.add(kind="update", step=step, wall_s=time.perf_counter() - t_rl, **m)
             progress.update(m)
         rl_wall = time.perf_counter() - t_rl
-        after = tuner.evaluate(s.eval_samples)
+        after = tuner.evaluate(s.eval_samples, seed=s.seed + 1000)
         if s.probe_sequences:
-            variance["at_final"] = tuner.gradient_variance(s.probe_sequences)
+            variance["at_final"] = tuner.gradient_variance(s.probe_sequences, s.seed + 2000)
         samples_after = _samples(tuner, s, "pi_theta")
     finally:
         progress.close()
