@@ -5,7 +5,8 @@ KL(pi_theta || pi_ref) grows, the proxy keeps rising while the gold score rises,
 falls. Here, for each seed, stages 1-3 (pi_ref, the pairs, r_phi) are made once and
 stage 4 is run once per beta on them, so the betas differ in nothing else. Per beta, over
 the seeds: the final proxy, gold and KL, the peak gold along training, and the gain in gold
-over pi_ref with its bootstrap 95% CI (``rlfoundations.experiments.stats``).
+over pi_ref with its bootstrap 95% CI (``rlfoundations.experiments.stats``). The peak is
+that of the SMOOTH-update moving average of the training batches' gold score.
 
     <out>/sweep.json   settings, per-run results, per-beta summaries
     <out>/sweep.png    proxy and gold against sqrt(KL), and the final gold per beta
@@ -51,7 +52,8 @@ def sweep(s: SweepSettings, on_run=None) -> dict:
         ref_gold = [r["before"]["gold"] for r in rs]
         per_beta[beta] = {
             **{k: summarize(v).as_dict() for k, v in after.items()},
-            "peak_gold": summarize([r["peak_gold_during_training"] for r in rs]).as_dict(),
+            # the peak of the smoothed curve: the max of raw batch means is biased upwards
+            "peak_gold": summarize([c[:, 1].max() for c in curves[beta]]).as_dict(),
             "gold_gain": summarize(np.subtract(after["gold"], ref_gold)).as_dict(),
             "vs_ref": compare(after["gold"], ref_gold),
             "ref_gold": float(np.mean(ref_gold))}
