@@ -184,3 +184,17 @@ def test_measuring_does_not_change_the_training(prepared):
                              prepared)
     assert [r["proxy"] for r in rows] == [r["proxy"] for r in rows_probed]
     assert [r["loss"] for r in rows] == [r["loss"] for r in rows_probed]
+
+
+def test_sweep_writes_its_table_and_plot(tmp_path):
+    from rlfoundations.rlhf.settings import SweepSettings
+    from rlfoundations.rlhf.sweep import sweep
+
+    base = RLHFSettings(corpus_size=300, pretrain_epochs=1, pairs=100, heldout_pairs=50,
+                        rm_epochs=1, steps=3, eval_samples=16, probe_sequences=0, quiet=True)
+    result = sweep(SweepSettings(betas=(0.0, 0.5), seeds=2, out=str(tmp_path), base=base))
+    assert set(result["per_beta"]) == {"0", "0.5"} and len(result["runs"]) == 4
+    assert result["per_beta"]["0"]["gold"]["n"] == 2
+    assert read_json(tmp_path / "sweep.json")["per_beta"].keys() == {"0", "0.5"}
+    assert (tmp_path / "sweep.png").stat().st_size > 1000
+    assert (tmp_path / "s1-beta0.5" / "summary.json").is_file()

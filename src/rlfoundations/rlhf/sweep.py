@@ -41,22 +41,10 @@ def sweep(s: SweepSettings, on_run=None) -> dict:
             rs = dataclasses.replace(base, beta=beta, run_dir=str(out / f"s{seed}-beta{beta:g}"))
             summary, rows = execute(rs, prepared)
             runs.append(summary)
-            curves[beta].append(np.stack([moving_average([r[k] for r in rows], SMOOTH)
-                                          for k in ("proxy", "gold", "kl")], 1))
+            curves[beta].append(curve(rows))
             if on_run is not None:
                 on_run(summary)
-    per_beta = {}
-    for beta in s.betas:
-        rs = [r for r in runs if r["beta"] == beta]
-        after = {k: [r["after"][k] for r in rs] for k in ("proxy", "gold", "kl", "length")}
-        ref_gold = [r["before"]["gold"] for r in rs]
-        per_beta[beta] = {
-            **{k: summarize(v).as_dict() for k, v in after.items()},
-            # the peak of the smoothed curve: the max of raw batch means is biased upwards
-            "peak_gold": summarize([c[:, 1].max() for c in curves[beta]]).as_dict(),
-            "gold_gain": summarize(np.subtract(after["gold"], ref_gold)).as_dict(),
-            "vs_ref": compare(after["gold"], ref_gold),
-            "ref_gold": float(np.mean(ref_gold))}
+    per_beta = aggregate(s.betas, runs, curves)
     result = {"settings": dataclasses.asdict(s), "per_beta": {f"{b:g}": v
                                                               for b, v in per_beta.items()},
               "runs": runs}
@@ -68,3 +56,26 @@ def sweep(s: SweepSettings, on_run=None) -> dict:
               f"baseline {s.base.baseline}"))
     write_json(out / "sweep.json", result)
     return result
+
+
+def curve(rows: list[dict]) -> np.ndarray:
+    """(steps, 3): the SMOOTH-update moving averages of proxy, gold and KL of a run's rows."""
+    return np.stack([moving_average([r[k] for r in rows], SMOOTH)
+                     for k in ("proxy", "gold", "kl")], 1)
+
+
+def aggregate(betas, runs: list[dict], curves: dict[float, list[np.ndarray]]) -> dict:
+    """Per beta, over the seeds: the final measures, the smoothed peak gold, the gain."""
+    per_beta = {}
+    for beta in betas:
+        rs = [r for r in runs if r["beta"] == beta]
+        after = {k: [r["after"][k] for r in rs] for k in ("proxy", "gold", "kl", "length")}
+        ref_gold = [r["before"]["gold"] for r in rs]
+        per_beta[beta] = {
+            **{k: summarize(v).as_dict() for k, v in after.items()},
+            # the peak of the smoothed curve: the max of raw batch means is biased upwards
+            "peak_gold": summarize([c[:, 1].max() for c in curves[beta]]).as_dict(),
+            "gold_gain": summarize(np.subtract(after["gold"], ref_gold)).as_dict(),
+            "vs_ref": compare(after["gold"], ref_gold),
+            "ref_gold": float(np.mean(ref_gold))}
+    return per_beta
