@@ -34,6 +34,7 @@ from rlfoundations.runs import (
     MODEL_FILE,
     ProgressLog,
     clean_json,
+    fresh_dir,
     read_json,
     read_progress,
     save_modules,
@@ -75,13 +76,8 @@ def versions() -> dict[str, str]:
 
 
 def default_run_dir(algo: str, s: TrainSettings) -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = Path(s.runs_root) / f"{algo}-{s.env}-s{s.seed}-{stamp}"
-    path, k = base, 1
-    while path.exists():
-        k += 1
-        path = base.with_name(f"{base.name}-{k}")
-    return path
+    """RUNS_ROOT/ALGO-ENV-sSEED-TIME, never an existing folder."""
+    return fresh_dir(s.runs_root, f"{algo}-{s.env}-s{s.seed}")
 
 
 RUN_FILES = ("config.json", "progress.csv", "summary.json", MODEL_FILE, CHECKPOINT_FILE,

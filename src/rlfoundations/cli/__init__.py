@@ -16,7 +16,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
-from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, train
+from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, rlhf, train
 
 Command = Callable[[list[str], str], int]
 
@@ -35,6 +35,9 @@ COMMANDS: dict[tuple[str, ...], tuple[Command, str]] = {
     ("experiment", "gradient-variance"): (
         experiment.gradient_main, "measure the variance of policy-gradient estimators"),
     ("sweep",): (experiment.sweep_main, "a grid of settings x seeds, local or on Ray"),
+    ("rlhf",): (rlhf.main, "exercise 4: RLHF in miniature, end to end"),
+    ("rlhf", "sweep"): (rlhf.sweep_main,
+                        "exercise 4: the beta sweep (reward-model over-optimization)"),
 }
 
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError)
