@@ -99,6 +99,7 @@ nav:
       - notebooks/03-policy-gradient-reinforce.ipynb
       - notebooks/04-return-normalization.ipynb
       - notebooks/05-gaussian-policy-pendulum.ipynb
+      - notebooks/06-rlhf-miniature.ipynb
   - Guides:
       - Tabular MDPs: mdp.md
       - Exercise 4, REINFORCE and RLHF: rlhf.md
