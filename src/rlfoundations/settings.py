@@ -107,6 +107,8 @@ class TrainSettings:
     """Where to write the run (default: RUNS_ROOT/ALGO-ENV-sSEED-TIME)."""
     runs_root: str = "runs"
     """Parent folder of the default run directory."""
+    overwrite: bool = False
+    """Replace an existing run directory."""
     save: bool = True
     """Write the run directory (config, progress, model, plot)."""
     quiet: bool = False
@@ -321,9 +323,14 @@ def load_preset(cls: type[TrainSettings], env: str, preset: str | None) -> dict:
                 f"preset {preset!r} is neither a file nor a built-in {algo} preset "
                 f"({', '.join(sorted(builtin)) or 'none'})")
         try:
-            values = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            values = json.loads(path.read_bytes().decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"preset file {path}: not UTF-8 text (byte "
+                             f"{exc.object[exc.start]:#04x} at offset {exc.start})") from None
+        except json.JSONDecodeError as exc:
             raise ValueError(f"preset file {path}: not valid JSON ({exc})") from None
+        except RecursionError:
+            raise ValueError(f"preset file {path}: nested too deeply") from None
         if not isinstance(values, dict):
             raise ValueError(f"preset file {path}: expected a JSON object of settings")
         where = f"preset file {path}"

@@ -2,8 +2,14 @@
 
 A small dispatcher picks the command from the first words of argv; each command parses
 its own options with tyro from a typed settings dataclass, whose field docstrings are
-its ``--help``. Bad input (ValueError, TypeError, FileNotFoundError) becomes one line on
-stderr and exit code 2, with no traceback (set RLF_DEBUG=1 to see it).
+its ``--help``. Bad input (ValueError, TypeError, an option tyro cannot parse) and every
+OS error (a read-only or full disk, a path that is a file: OSError, and MemoryError or
+RecursionError from a user's file) become one line on stderr and exit code 2, with no
+traceback (set RLF_DEBUG=1 to see it). A closed stdout (``rlf ... | head -1``) is not an
+error: exit 0, quietly.
+
+Exit codes: 0 ok; 1 a sweep or experiment finished with failed trials; 2 bad input or an
+OS error; 3 a training run diverged; 130 interrupted (Ctrl-C).
 
 The command modules import nothing heavy at module level (torch, gymnasium and matplotlib
 are imported inside the functions that need them), so ``rlf mdp ...`` and ``rlf --help``
@@ -12,9 +18,11 @@ never load torch (tests/test_mdp_cli.py checks it).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, train
 
@@ -37,7 +45,90 @@ COMMANDS: dict[tuple[str, ...], tuple[Command, str]] = {
     ("sweep",): (experiment.sweep_main, "a grid of settings x seeds, local or on Ray"),
 }
 
-USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError)
+USER_ERRORS = (ValueError, TypeError)
+HELP = ("-h", "--help")
+
+
+class ParseError(ValueError):
+    """tyro's error box, as one line."""
+
+
+def _one_line(box: str, prog: str) -> str:
+    """The message of tyro's error box (a title, the error, its help, separators).
+
+    "Error parsing --tol: could not convert string to float: 'abc'", "Unrecognized options:
+    --methd; perhaps you meant --method", "Missing from rlf mdp solve: NAME|FILE"."""
+    sections: list[list[str]] = [[]]
+    for raw in box.splitlines():
+        line = raw.strip()
+        if not line or line[0] in "╭╰":
+            continue
+        inner = line.strip("│").strip()
+        if inner and set(inner) <= set("─├┤ "):
+            sections.append([])
+        elif inner:
+            sections[-1].append(inner)
+    first = sections[0] or ["cannot parse the options"]
+    text = f"{first[0]} {first[1]}" if first[0].endswith(":") and len(first) > 1 else (
+        " ".join(first))
+    for section in sections[1:]:
+        if section and section[0].startswith("Perhaps you meant") and len(section) > 1:
+            text += f"; perhaps you meant {section[1].split()[0]}"
+    return f"{' '.join(text.split())} (see {prog} --help)"
+
+
+@contextlib.contextmanager
+def _tyro_one_line() -> Iterator[None]:
+    """While a command runs, tyro's parse errors (a box of 5 to 13 lines) become one
+    ParseError; ``--help`` keeps its full output. tyro.cli is wrapped here, once, so that
+    every command module gets it without changing how it calls tyro."""
+    import tyro
+
+    original = tyro.cli
+
+    def cli(*args, **kwargs):
+        argv = kwargs.get("args") or []
+        if any(a in HELP for a in argv):
+            return original(*args, **kwargs)
+        buf = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(buf):
+                result = original(*args, **kwargs)
+        except SystemExit as exc:
+            if exc.code in (0, None):
+                raise
+            raise ParseError(_one_line(buf.getvalue(), str(kwargs.get("prog", "rlf")))
+                             ) from None
+        sys.stderr.write(buf.getvalue())  # warnings of a successful parse
+        return result
+
+    tyro.cli = cli  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        tyro.cli = original
+
+
+def _os_error(exc: OSError) -> str:
+    """``<what> (<path>)``: "Read-only file system (runs/x/config.json)"."""
+    what = exc.strerror or str(exc) or type(exc).__name__
+    paths = [str(p) for p in (exc.filename, exc.filename2) if p is not None]
+    return f"{what} ({', '.join(paths)})" if paths else what
+
+
+def _stdout_closed() -> int:
+    """``rlf ... | head -1``: the reader left; not an error. Point stdout at devnull so the
+    interpreter's final flush does not fail too (as the Python docs on SIGPIPE advise)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def _debug() -> bool:
+    return os.environ.get("RLF_DEBUG", "").lower() in ("1", "true", "yes")
 
 
 def _usage(prefix: tuple[str, ...] = ()) -> str:
@@ -57,21 +148,44 @@ def main(argv: Sequence[str] | None = None) -> int:
         words = tuple(args[:n])
         if words in COMMANDS:
             func = COMMANDS[words][0]
-            try:
-                return int(func(args[n:], "rlf " + " ".join(words)) or 0)
-            except USER_ERRORS as exc:
-                if os.environ.get("RLF_DEBUG", "").lower() in ("1", "true", "yes"):
-                    raise
-                print(f"rlf: error: {exc}", file=sys.stderr)
-                return 2
-            except KeyboardInterrupt:
-                print("rlf: interrupted", file=sys.stderr)
-                return 130
+            return _run(func, args[n:], "rlf " + " ".join(words))
     prefix = tuple(args[:1])
     known = any(w[:1] == prefix for w in COMMANDS)
     what = " ".join(args[:2]) if known else args[0]
     print(f"rlf: error: unknown command {what!r}\n\n{_usage(prefix if known else ())}",
           file=sys.stderr)
+    return 2
+
+
+def _run(func: Command, argv: list[str], prog: str) -> int:
+    message = None
+    try:
+        with _tyro_one_line():
+            code = int(func(argv, prog) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handlers
+        return code
+    except BrokenPipeError:
+        return _stdout_closed()
+    except KeyboardInterrupt:
+        print("rlf: interrupted", file=sys.stderr)
+        return 130
+    except USER_ERRORS as exc:
+        if _debug():
+            raise
+        message = str(exc)
+    except OSError as exc:  # a read-only or full disk, a path that is a file, ...
+        if _debug():
+            raise
+        message = _os_error(exc)
+    except MemoryError:
+        if _debug():
+            raise
+        message = "out of memory (an input too large to fit?)"
+    except RecursionError:
+        if _debug():
+            raise
+        message = "an input nested too deeply to read"
+    print(f"rlf: error: {message}", file=sys.stderr)
     return 2
 
 

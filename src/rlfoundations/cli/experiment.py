@@ -26,6 +26,13 @@ def variance_main(argv: list[str], prog: str) -> int:
     s = check(tyro.cli(VarianceSettings, args=argv, prog=prog))
     result = run(s)
     console = Console()
+    if "failed" in result:
+        for r in result["failed"]:
+            console.print(f"{r.get('status')}: {r['label']} seed {r['seed']}: "
+                          f"{r.get('error', 'did not finish')}", markup=False, highlight=False)
+        console.print(f"{len(result['failed'])} run(s) did not finish, so no statistics; "
+                      "rerun the same command to retry them", markup=False)
+        return 1
     table = Table(title=f"REINFORCE on {s.env}, {s.seeds} seeds x {s.episodes} episodes")
     for col in ("returns", f"final (last {s.last}) mean [95% CI]", "IQM", "std across seeds",
                 "all episodes mean [95% CI]"):
@@ -180,32 +187,68 @@ def _pair(item: str, flag: str) -> tuple[str, str]:
     return key.strip().replace("-", "_"), value
 
 
+def _pairs(items: list[str], flag: str) -> dict[str, str]:
+    pairs: dict[str, str] = {}
+    for item in items:
+        key, value = _pair(item, flag)
+        if key in pairs:
+            raise ValueError(f"{flag} {key} is given twice; give each setting once")
+        pairs[key] = value
+    return pairs
+
+
 def sweep_main(argv: list[str], prog: str) -> int:
-    from rlfoundations.experiments.sweep import grid, label_of, make_jobs, run_jobs
+    from rlfoundations.experiments.sweep import grid, label_of, make_jobs, run_jobs, status_of
     from rlfoundations.trainer import settings_for
 
     s = check(tyro.cli(SweepSettings, args=argv, prog=prog))
-    axes = {k: [_value(v) for v in _split_top(vals)]
-            for k, vals in (_pair(g, "--grid") for g in s.grid)}
-    common = {k: _value(v) for k, v in (_pair(x, "--set") for x in s.set)}
+    axes: dict[str, list] = {}
+    for k, vals in _pairs(s.grid, "--grid").items():
+        texts = _split_top(vals)
+        axes[k] = [_value(v) for v in texts]
+        seen: dict[str, str] = {}
+        for text, v in zip(texts, axes[k], strict=True):
+            key = json.dumps(v, sort_keys=True)
+            if key in seen:
+                raise ValueError(f"--grid {k}: {seen[key]} and {text} are the same value; "
+                                 "give each value once")
+            seen[key] = text
+    common = {k: _value(v) for k, v in _pairs(s.set, "--set").items()}
     configs = grid(axes)
+    jobs = make_jobs(s.algo, configs, range(s.seeds), s.out, common)  # names checked here
     for config in configs:  # fail before starting anything: every setting is checked here
         settings_for(s.algo, **common, **config)
-    jobs = make_jobs(s.algo, configs, range(s.seeds), s.out, common)
     results = run_jobs(jobs, s.out, s.workers, s.backend, ray_address=s.ray_address)
     table = Table(title=f"{s.algo} sweep: {len(configs)} configurations x {s.seeds} seeds")
     table.add_column("configuration", overflow="fold")
-    for col in ("solved", "median steps to solve", "final eval median [IQR]", "median train s"):
+    for col in ("solved", "median steps to solve", "final eval median [IQR]", "median train s",
+                "failed"):
         table.add_column(col, justify="right")
+    failures = []
     for config in configs:
         rs = [r for r in results if r["label"] == label_of(config)]
+        bad = [r for r in rs if status_of(r) not in ("ok", "diverged")]
+        failures += bad
+        rs = [r for r in rs if r not in bad]
         evals = np.array([r["final_eval_mean"] for r in rs], dtype=float)
         steps = [r["solved_at_env_steps"] for r in rs if r["solved"]]
-        q1, med, q3 = np.nanpercentile(evals, [25, 50, 75]) if len(evals) else (np.nan,) * 3
-        table.add_row(label_of(config), f"{len(steps)}/{len(rs)}",
+        diverged = sum(status_of(r) == "diverged" for r in rs)
+        q1, med, q3 = (np.nanpercentile(evals, [25, 50, 75])
+                       if np.isfinite(evals).any() else (np.nan,) * 3)
+        table.add_row(label_of(config), f"{len(steps)}/{len(rs)}"
+                      + (f" ({diverged} diverged)" if diverged else ""),
                       f"{np.median(steps):,.0f}" if steps else "-",
-                      f"{med:.1f} [{q1:.1f}, {q3:.1f}]",
-                      f"{np.median([r['train_wall_s'] for r in rs]):.2f}")
-    Console().print(table)
-    print(f"runs and sweep.json in {s.out}")
-    return 0
+                      f"{med:.1f} [{q1:.1f}, {q3:.1f}]" if rs else "-",
+                      f"{np.median([r['train_wall_s'] for r in rs]):.2f}" if rs else "-",
+                      str(len(bad)) if bad else "")
+    console = Console()
+    console.print(table)
+    for r in failures:
+        tb = f"; traceback in {r['run_dir']}/traceback.txt" if status_of(r) == "failed" else ""
+        console.print(f"{status_of(r)}: {r['label']} seed {r['seed']}: "
+                      f"{r.get('error', 'did not finish')}{tb}", markup=False, highlight=False)
+    missing = s.seeds * len(configs) - len(results)
+    print(f"runs and sweep.json in {s.out}"
+          + (f"; {len(failures) + missing} job(s) did not finish: rerun the same command to "
+             "retry them" if failures or missing else ""))
+    return 1 if failures or missing else 0

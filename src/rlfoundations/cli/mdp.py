@@ -91,10 +91,11 @@ def _solve(s: SolveSettings):
     if s.method == "value-iteration":
         res = M.value_iteration(model, tol=s.tol, trace=s.show_trace, iterations=s.iterations)
     elif s.method == "policy-iteration":
-        res = M.policy_iteration(model, max_iter=s.iterations or 1000)
+        res = M.policy_iteration(model, max_iter=1000 if s.iterations is None else s.iterations)
     elif s.method == "modified-policy-iteration":
         res = M.modified_policy_iteration(model, tol=s.tol, trace=s.show_trace,
-                                          max_iter=s.iterations or 100_000)
+                                          max_iter=100_000 if s.iterations is None
+                                          else s.iterations)
     else:
         if s.policy == "uniform":
             pi = M.uniform_policy(model.q_mask)
@@ -150,7 +151,8 @@ def _print_human(model, res, s: SolveSettings) -> None:
     from rich.table import Table
 
     con = Console()
-    bound = "none (gamma = 1)" if not math.isfinite(res.bound) else f"{res.bound:.3g}"
+    bound = f"{res.bound:.3g}" if math.isfinite(res.bound) else (
+        "none (gamma = 1)" if model.gamma == 1 else "none")
     target = "V^pi" if res.method.startswith("evaluate") else "V*"
     con.print(f"[bold]{model.name}[/]: S={model.S}, A={model.A}, gamma={model.gamma:g}; "
               f"{res.method}: {res.iterations} iteration(s), residual ||TV - V|| = "

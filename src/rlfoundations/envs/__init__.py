@@ -44,6 +44,20 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
         ) from None
 
 
+def check_spaces(env_id: str, observation_space, action_space) -> None:
+    """What the policies take: a flat Box of observations; Discrete or flat Box actions.
+    Anything else (Blackjack-v1's Tuple, a Dict) is a ValueError that says so."""
+    obs_ok = isinstance(observation_space, gym.spaces.Box) and len(observation_space.shape) == 1
+    act_ok = isinstance(action_space, gym.spaces.Discrete) or (
+        isinstance(action_space, gym.spaces.Box) and len(action_space.shape) == 1)
+    if not obs_ok or not act_ok:
+        what = (f"observation space {observation_space}" if not obs_ok
+                else f"action space {action_space}")
+        raise ValueError(f"{env_id}: its {what} is not supported; rlfoundations trains on "
+                         "flat Box observations with Discrete or flat Box actions (e.g. "
+                         "CartPole-v1, Pendulum-v1)")
+
+
 def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
              **kwargs) -> VectorEnv:
     """``num_envs`` copies of ``env_id`` as one Gymnasium vector env.
@@ -82,7 +96,13 @@ def _build(env_id: str, spec, num_envs: int, native: bool | None, kwargs: dict) 
             raise ValueError(f"{env_id} has no native batched implementation")
     if envs is None:
         def thunk():
-            return gym.make(env_id, disable_env_checker=True, **kwargs)
+            env = gym.make(env_id, disable_env_checker=True, **kwargs)
+            try:
+                check_spaces(env_id, env.observation_space, env.action_space)
+            except ValueError:
+                env.close()
+                raise
+            return env
 
         envs = SerialVectorEnv([thunk] * num_envs)
     return envs

@@ -1,10 +1,24 @@
 """Sweeps: a grid of settings x seeds, each a ``train()`` run with its own run directory.
 
-Local by default (a process pool, one torch thread per worker); ``backend="ray"`` sends
-the same jobs to a Ray cluster (``ray.init(address=...)``, or a local Ray) when one machine
-is not enough. Resumable: a job whose run directory already holds a complete summary.json
-is not run again, and ``sweep.json`` is rewritten (atomically) after every finished job,
-so an interrupted sweep loses at most the runs in flight.
+Local by default (worker processes, one torch thread each); ``backend="ray"`` sends the same
+jobs to a Ray cluster (``ray.init(address=...)``, or a local Ray of its own) when one machine
+is not enough.
+
+What a sweep promises (docs/reliability.md lists the faults it is tested against):
+
+* A trial that raises is recorded, not fatal: status ``"failed"``, the error in one line,
+  the traceback in ``traceback.txt`` in its run directory; the other trials run. A worker
+  process that dies (a segfault, the OOM killer) is restarted and its job retried, up to
+  ``MAX_TRIES`` times, then recorded as failed the same way.
+* Resumable: a job whose run directory holds a complete summary.json is not run again, so a
+  rerun retries only what failed or did not finish; ``sweep.json`` is rewritten
+  (atomically) after every finished job.
+* Ctrl-C: no new job starts; running jobs get the interrupt, save what they did (their
+  summary says ``"interrupted": true``) and the sweep raises KeyboardInterrupt.
+* Workers end when their parent does (Linux: PR_SET_PDEATHSIG; elsewhere a watchdog thread).
+* Ray: each task trains into a temporary folder on its node and sends the files back, so
+  every run lands under the driver's ``out`` whatever node ran it (no shared file system
+  needed; see docs/reliability.md for why this and not Ray Tune's storage).
 """
 
 from __future__ import annotations
@@ -12,12 +26,24 @@ from __future__ import annotations
 import itertools
 import json
 import os
-from collections.abc import Iterable, Mapping
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+import signal
+import socket
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from rlfoundations.runs import write_json
+from rlfoundations.runs import atomic_write, write_json
+
+MAX_TRIES = 3  # runs of a job whose worker died, before it is recorded as failed
+GRACE_S = 60.0  # how long an interrupted sweep waits for its running jobs to save
+TRACEBACK_FILE = "traceback.txt"
+RESERVED = ("seed", "run_dir", "quiet", "save")  # set by the sweep itself, per job
 
 
 @dataclass
@@ -33,8 +59,19 @@ class Job:
 
 
 def grid(axes: Mapping[str, Iterable]) -> list[dict]:
-    """The cartesian product of the axes: {"lr": [1, 2], "gamma": [.9]} -> 2 dicts."""
+    """The cartesian product of the axes: {"lr": [1, 2], "gamma": [.9]} -> 2 dicts.
+
+    Two equal values on one axis (0.001 and 1e-3) would be two grid points writing the same
+    run directories: a ValueError names them."""
     keys = list(axes)
+    for k in keys:
+        seen: dict[str, Any] = {}
+        for v in axes[k]:
+            key = json.dumps(v, sort_keys=True)  # true and 1 differ; 0.001 and 1e-3 do not
+            if key in seen:
+                raise ValueError(f"--grid {k}: {seen[key]!r} and {v!r} are the same value; "
+                                 "give each value once")
+            seen[key] = v
     return [dict(zip(keys, values, strict=True))
             for values in itertools.product(*(list(axes[k]) for k in keys))]
 
@@ -46,27 +83,76 @@ def label_of(config: dict) -> str:
 def make_jobs(algo: str, configs: list[dict], seeds: Iterable[int], out: str | Path,
               common: dict | None = None) -> list[Job]:
     out = Path(out)
-    jobs = []
+    common = common or {}
+    for name in RESERVED:
+        if name in common or any(name in c for c in configs):
+            raise ValueError(f"setting {name!r} cannot be swept or set: the sweep sets it "
+                             "for each job (seeds: --seeds N runs seeds 0..N-1)")
+    for c in configs:
+        both = sorted(set(c) & set(common))
+        if both:
+            raise ValueError(f"setting {both[0]!r} is both a --grid axis and a --set value; "
+                             "give it once")
+    jobs: list[Job] = []
+    dirs: dict[str, str] = {}
     for config in configs:
         label = label_of(config)
         safe = label.replace("/", "_").replace(" ", "")
         for seed in seeds:
-            jobs.append(Job(algo, {**(common or {}), **config}, label, int(seed),
-                            str(out / safe / f"seed{seed}")))
+            run_dir = str(out / safe / f"seed{seed}")
+            if run_dir in dirs:
+                raise ValueError(f"grid points {dirs[run_dir]!r} and {label!r} would write the "
+                                 f"same run directory {run_dir}")
+            dirs[run_dir] = label
+            jobs.append(Job(algo, {**common, **config}, label, int(seed), run_dir))
     return jobs
 
 
-def _run_job(job: Job) -> dict:
-    """One job in a worker: one torch thread, no progress bar, the summary back."""
+def status_of(result: dict) -> str:
+    """ok, diverged, failed or interrupted."""
+    if "status" in result:
+        return str(result["status"])
+    if result.get("interrupted"):
+        return "interrupted"
+    return "diverged" if result.get("diverged") else "ok"
+
+
+def _failed(job: Job, error: str, tb: str | None = None) -> dict:
+    """The result of a job that did not finish, its traceback (if any) in its run dir."""
+    if tb is not None:
+        try:
+            atomic_write(Path(job.run_dir) / TRACEBACK_FILE, tb)
+        except OSError:
+            pass  # the error itself still reaches sweep.json and the table
+    return {"label": job.label, "seed": job.seed, "status": "failed", "error": error,
+            "run_dir": job.run_dir}
+
+
+def _run_job(job: Job, run_dir: str | None = None) -> dict:
+    """One job: its summary (with ``status``), or a failed result. Never raises Exception.
+
+    ``run_dir``: train there instead of ``job.run_dir`` (a Ray task's temporary folder)."""
     import torch
 
     from rlfoundations.trainer import train
 
     torch.set_num_threads(1)
-    summary = train(job.algo, **job.as_kwargs())
-    if summary.get("interrupted"):  # Ctrl-C stops the sweep, not just this run
-        raise KeyboardInterrupt
-    return {"label": job.label, "seed": job.seed, **summary}
+    where = Job(job.algo, job.settings, job.label, job.seed, run_dir or job.run_dir)
+    Path(where.run_dir, TRACEBACK_FILE).unlink(missing_ok=True)  # from a failed earlier try
+    # _done() has checked that whatever is in the folder is this job's own unfinished run.
+    # TODO(lead): where the folder holds a checkpoint, continue it with
+    # rlfoundations.trainer.resume(run_dir) instead of starting over (not testable here).
+    kwargs = {**where.as_kwargs(), "overwrite": True}
+    try:
+        summary = train(job.algo, **kwargs)
+    except KeyboardInterrupt:
+        return {"label": job.label, "seed": job.seed, "status": "interrupted",
+                "run_dir": where.run_dir}
+    except Exception as exc:  # a trial's failure is a result of the sweep, not its end
+        return _failed(where, f"{type(exc).__name__}: {exc}", traceback.format_exc())
+    result = {"label": job.label, "seed": job.seed, **summary}
+    result["status"] = status_of(result)
+    return result
 
 
 def _done(job: Job) -> dict | None:
@@ -74,13 +160,13 @@ def _done(job: Job) -> dict | None:
 
     A run made with other settings in the same folder is an error, not a result."""
     run = Path(job.run_dir)
+    if run.exists() and not run.is_dir():
+        raise ValueError(f"{run} is a file, not a run directory; use another --out folder")
     path = run / "summary.json"
-    if not path.is_file():
-        return None
+    config_path = run / "config.json"
     try:
-        summary = json.loads(path.read_text())
-        config = json.loads((run / "config.json").read_text())
-    except (json.JSONDecodeError, FileNotFoundError):
+        config = json.loads(config_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, FileNotFoundError, NotADirectoryError):
         return None
     wanted = json.loads(json.dumps({k: v for k, v in job.as_kwargs().items()
                                     if k not in ("run_dir", "quiet")}))
@@ -90,40 +176,55 @@ def _done(job: Job) -> dict | None:
     if differ:
         raise ValueError(f"{run} holds a run with other settings ({', '.join(differ)}); "
                          "use another --out folder, or delete it to rerun")
-    return None if summary.get("interrupted") else {"label": job.label, "seed": job.seed,
-                                                    **summary}
+    try:
+        summary = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, FileNotFoundError):
+        return None
+    if not isinstance(summary, dict) or summary.get("interrupted") or summary.get("error"):
+        return None
+    result = {"label": job.label, "seed": job.seed, **summary}
+    result["status"] = status_of(result)
+    return result
+
+
+Record = Callable[[int, dict], None]
 
 
 def run_jobs(jobs: list[Job], out: str | Path, workers: int | None = None,
              backend: str = "local", progress: bool = True,
              ray_address: str | None = None) -> list[dict]:
-    """Run ``jobs`` (skipping finished ones); their summaries, in job order."""
+    """Run ``jobs`` (skipping finished ones); their results, in job order.
+
+    Each result has ``status``: ok, diverged (a finished run whose loss went non-finite),
+    failed (``error``; the traceback in the run dir) or interrupted. Ctrl-C raises
+    KeyboardInterrupt once the running jobs have saved (sweep.json holds them)."""
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     workers = max(1, os.cpu_count() or 1) if workers is None else workers
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
     results: dict[int, dict] = {}
     for i, job in enumerate(jobs):
         if (done := _done(job)) is not None:
             results[i] = done
     todo = [i for i in range(len(jobs)) if i not in results]
+    out.mkdir(parents=True, exist_ok=True)
 
-    def record(i: int, summary: dict) -> None:
-        results[i] = summary
-        write_json(out / "sweep.json", {"jobs": len(jobs), "finished": len(results),
-                                        "results": [results[k] for k in sorted(results)]})
+    def record(i: int, result: dict) -> None:
+        results[i] = result
+        finished = [r for r in results.values() if status_of(r) in ("ok", "diverged")]
+        write_json(out / "sweep.json", {
+            "jobs": len(jobs), "finished": len(finished),
+            "failed": sum(status_of(r) == "failed" for r in results.values()),
+            "results": [results[k] for k in sorted(results)]})
 
     bar = _bar(len(jobs), len(results), progress)
     try:
         if backend == "ray":
             _run_ray(jobs, todo, workers, record, bar, ray_address)
-        elif workers == 1 or len(todo) <= 1:
-            for i in todo:
-                record(i, _run_job(jobs[i]))
-                bar.advance()
         else:
             _run_local(jobs, todo, workers, record, bar)
     finally:
@@ -131,46 +232,252 @@ def run_jobs(jobs: list[Job], out: str | Path, workers: int | None = None,
     return [results[i] for i in sorted(results)]
 
 
-def _run_local(jobs, todo, workers, record, bar) -> None:
-    import multiprocessing as mp
-
-    # spawn, not fork: torch and forked threads do not mix
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        pending = {pool.submit(_run_job, jobs[i]): i for i in todo}
+# ----------------------------------------------------------------------- local workers
+def _die_with_parent(parent: int) -> None:
+    """Get SIGTERM when the parent process ends (it then saves what it did, and exits)."""
+    if sys.platform.startswith("linux"):
         try:
-            while pending:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    record(pending.pop(fut), fut.result())
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:  # also the fallback where prctl is missing
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent:  # died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _interrupt_once(signum, frame) -> None:
+    """First SIGINT/SIGTERM: KeyboardInterrupt (the run saves); later ones are ignored, so
+    a second Ctrl-C cannot break the saving."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
+def _worker_main(conn, parent: int) -> None:
+    """A worker process: jobs in through ``conn``, results out, until None or an interrupt."""
+    signal.signal(signal.SIGINT, _interrupt_once)
+    signal.signal(signal.SIGTERM, _interrupt_once)
+    try:
+        _die_with_parent(parent)
+        while True:
+            job = conn.recv()
+            if job is None:
+                return
+            result = _run_job(job)
+            conn.send(result)
+            if result["status"] == "interrupted":
+                return
+    except (KeyboardInterrupt, EOFError, OSError):
+        return
+
+
+class _Worker:
+    def __init__(self, ctx) -> None:
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, os.getpid()), daemon=True)
+        self.proc.start()
+        child.close()
+        self.job: int | None = None
+
+    def stop(self, timeout: float) -> None:
+        if self.proc.is_alive() and self.job is None:
+            try:
+                self.conn.send(None)
+            except OSError:
+                pass
+        self.proc.join(timeout)
+        if self.proc.is_alive():
+            self.proc.terminate()  # SIGTERM: the worker saves, then exits
+            self.proc.join(5.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+        self.conn.close()
+
+
+def _run_local(jobs: list[Job], todo: list[int], workers: int, record: Record, bar) -> None:
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")  # spawn, not fork: torch and forked threads do not mix
+    queue, tries = deque(todo), dict.fromkeys(todo, 0)
+    pool: list[_Worker] = []
+
+    def finish(w: _Worker, result: dict) -> None:
+        assert w.job is not None
+        record(w.job, result)
+        bar.advance()
+        w.job = None
+
+    def collect(ready: list) -> None:
+        for w in [w for w in pool if w.job is not None]:
+            if w.conn in ready or w.proc.sentinel in ready:
+                try:
+                    finish(w, w.conn.recv())
+                    continue
+                except (EOFError, OSError):
+                    pass
+                w.proc.join(5.0)  # the worker died running its job
+                assert w.job is not None
+                i, w.job = w.job, None
+                pool.remove(w)
+                w.stop(0)
+                tries[i] += 1
+                if tries[i] >= MAX_TRIES:
+                    record(i, _failed(jobs[i], f"the worker process died {tries[i]} times "
+                                      f"running this job (last exit code {w.proc.exitcode})"))
                     bar.advance()
-        except BaseException:
-            for fut in pending:
-                fut.cancel()
-            raise
+                else:
+                    queue.appendleft(i)
+
+    try:
+        while queue or any(w.job is not None for w in pool):
+            pool[:] = [w for w in pool if w.proc.is_alive() or w.job is not None]
+            while queue and sum(w.job is not None for w in pool) < workers:
+                idle = [w for w in pool if w.job is None]
+                w = idle[0] if idle else _Worker(ctx)
+                if not idle:
+                    pool.append(w)
+                w.job = queue.popleft()
+                w.conn.send(jobs[w.job])
+            busy = [w for w in pool if w.job is not None]
+            collect(wait([x for w in busy for x in (w.conn, w.proc.sentinel)]))
+    except KeyboardInterrupt:
+        # No new job starts. The running ones get SIGINT (a terminal's Ctrl-C has sent it
+        # already; their handler ignores the second), save, and send their results.
+        busy = [w for w in pool if w.job is not None]
+        for w in busy:
+            if w.proc.is_alive() and w.proc.pid is not None:
+                os.kill(w.proc.pid, signal.SIGINT)
+        deadline = time.monotonic() + GRACE_S
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # let them finish saving
+        try:
+            while any(w.job is not None for w in pool) and time.monotonic() < deadline:
+                busy = [w for w in pool if w.job is not None]
+                ready = wait([x for w in busy for x in (w.conn, w.proc.sentinel)],
+                             timeout=deadline - time.monotonic())
+                for w in busy:
+                    if w.conn in ready or w.proc.sentinel in ready:
+                        try:
+                            finish(w, w.conn.recv())
+                        except (EOFError, OSError):
+                            w.job = None
+        finally:
+            signal.signal(signal.SIGINT, old)
+        raise
+    finally:
+        for w in pool:
+            w.stop(10.0)
 
 
-def _run_ray(jobs, todo, workers, record, bar, address) -> None:
+# ------------------------------------------------------------------------------- Ray
+def _run_remote(job: Job) -> dict:
+    """A Ray task: train into a temporary folder of this node, send the files back."""
+    import shutil
+    import tempfile
+
+    tmp = tempfile.mkdtemp(prefix="rlf-job-")
+    try:
+        result = _run_job(job, run_dir=tmp)
+        files = {}
+        for path in sorted(Path(tmp).rglob("*")):
+            if path.is_file() and not path.name.startswith("."):
+                files[str(path.relative_to(tmp))] = path.read_bytes()
+        result["files"] = files
+        return result
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _land(job: Job, result: dict) -> dict:
+    """Write a Ray task's files under the job's run directory on the driver (summary.json
+    last, so a folder with a summary is complete); paths inside point there."""
+    files: dict[str, bytes] = result.pop("files", {})
+    run = Path(job.run_dir)
+    (run / TRACEBACK_FILE).unlink(missing_ok=True)
+    for name in ("config.json", "summary.json"):
+        if name in files:
+            try:
+                doc = json.loads(files[name])
+                if isinstance(doc, dict) and "run_dir" in doc:
+                    doc["run_dir"] = job.run_dir
+                    files[name] = (json.dumps(doc, indent=2) + "\n").encode()
+            except ValueError:
+                pass
+    for name in sorted(files, key=lambda n: n == "summary.json"):
+        atomic_write(run / name, files[name])
+    result["run_dir"] = job.run_dir
+    return result
+
+
+def check_ray_address(address: str, timeout: float = 5.0) -> None:
+    """Fail fast on a HOST:PORT nobody listens on (Ray itself would wait for minutes)."""
+    if address in ("auto", "local") or "://" in address:
+        return
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ValueError(f"--ray-address {address!r}: expected HOST:PORT, 'auto' or "
+                         "ray://HOST:PORT")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ValueError(f"no Ray cluster at {address} ({exc.strerror or exc}); start one "
+                         "with `ray start --head`, or leave out --ray-address for a local "
+                         "Ray") from None
+
+
+def _run_ray(jobs: list[Job], todo: list[int], workers: int, record: Record, bar,
+             address: str | None) -> None:
     try:
         import ray
     except ImportError:
         raise ValueError("backend 'ray' needs Ray: pip install 'rlfoundations[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
+        if address:
+            check_ray_address(address)
         try:
-            ray.init(address=address, num_cpus=None if address else workers,
-                     include_dashboard=False, log_to_driver=False)
+            if address:  # an existing cluster: its own resources, none may be given
+                ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            else:  # a new local Ray, even when a cluster is running on this machine
+                ray.init(address="local", num_cpus=workers, include_dashboard=False,
+                         log_to_driver=False)
         except ConnectionError as exc:
-            raise ValueError(f"no Ray cluster at {address!r} ({exc}); start one with "
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise ValueError(f"no Ray cluster at {address!r} ({first}); start one with "
                              "`ray start --head`, or leave out --ray-address for a local "
                              "Ray") from None
     try:
-        remote = ray.remote(num_cpus=1)(_run_job)
+        # max_retries: Ray reruns a task whose worker died; after that it is a failure
+        remote = ray.remote(num_cpus=1, max_retries=MAX_TRIES - 1)(_run_remote)
         pending = {remote.remote(jobs[i]): i for i in todo}
-        while pending:
-            finished, _ = ray.wait(list(pending), num_returns=1)
-            for ref in finished:
-                record(pending.pop(ref), ray.get(ref))
-                bar.advance()
+        try:
+            while pending:
+                finished, _ = ray.wait(list(pending), num_returns=1)
+                for ref in finished:
+                    i = pending.pop(ref)
+                    try:
+                        result = _land(jobs[i], ray.get(ref))
+                    except ray.exceptions.RayError as exc:
+                        text = str(exc).strip().splitlines()
+                        result = _failed(jobs[i], f"{type(exc).__name__}: "
+                                         f"{text[0] if text else ''}", str(exc))
+                    record(i, result)
+                    bar.advance()
+        except KeyboardInterrupt:
+            for ref in pending:  # no new job starts; running ones get KeyboardInterrupt
+                ray.cancel(ref)
+            raise
     finally:
         if started_here:
             ray.shutdown()

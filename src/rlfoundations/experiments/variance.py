@@ -22,7 +22,7 @@ import numpy as np
 from scipy import stats as sps
 
 from rlfoundations.experiments import stats
-from rlfoundations.experiments.sweep import make_jobs, run_jobs
+from rlfoundations.experiments.sweep import make_jobs, run_jobs, status_of
 from rlfoundations.runs import read_progress, write_json
 from rlfoundations.settings import Count, NonNegativeInt, check
 
@@ -65,13 +65,26 @@ class VarianceSettings:
 
 
 def run(s: VarianceSettings, progress: bool = True) -> dict:
+    """Both arms' statistics; if a run failed, ``{"settings", "failed": [results]}`` instead
+    (a rerun retries only those)."""
     check(s)
     out = Path(s.out)
     configs = [{"normalize_returns": v} for v in ARMS.values()]
     jobs = make_jobs("reinforce", configs, range(s.seeds), out / "runs",
                      common={"env": s.env, "episodes": s.episodes, "eval_every": 0,
                              "eval_episodes": 5})
-    run_jobs(jobs, out, s.workers, s.backend, progress, s.ray_address)
+    from rlfoundations.trainer import settings_for
+
+    for job in jobs[:: s.seeds]:  # check before training: a budget the preset rounds up
+        per = getattr(settings_for("reinforce", **job.settings), "episodes_per_update", 1)
+        if s.episodes % per:
+            raise ValueError(f"episodes ({s.episodes}) must be a multiple of "
+                             f"episodes_per_update ({per}, from the preset for {s.env}): "
+                             f"try --episodes {s.episodes + per - s.episodes % per}")
+    results = run_jobs(jobs, out, s.workers, s.backend, progress, s.ray_address)
+    failed = [r for r in results if status_of(r) not in ("ok", "diverged")]
+    if failed or len(results) < len(jobs):
+        return {"settings": vars(s), "failed": failed}
     curves, final, auc = {}, {}, {}
     for arm, flag in ARMS.items():
         rows = [[r["return"] for r in read_progress(j.run_dir, kind="episode")]

@@ -18,7 +18,10 @@
       "missing_mass": "terminates"            optional: rows of P may sum to less than 1,
     }                                         the rest ends the episode (default "error")
 
-A malformed file raises ValueError with one line naming the file and the field.
+A malformed file raises ValueError with one line naming the file and the field; so do a
+file that is not UTF-8, one nested too deeply for the parser, and sizes that cannot fit
+(checked before anything is allocated: at most ``MAX_ENTRIES`` state-action pairs, and
+``MAX_ENTRIES`` entries for a dense "P").
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from .model import TabularMDP
+
+MAX_ENTRIES = 50_000_000  # S * A (and A * S * S for a dense P): 400 MB per float64 array
+MAX_FILE_BYTES = 1 << 30  # 1 GiB of JSON
 
 FIELDS = {"name", "gamma", "states", "actions", "transitions", "P", "R", "initial",
           "terminal", "action_mask", "grid", "format", "description", "missing_mass"}
@@ -98,6 +104,12 @@ def from_dict(doc: Any, where: str = "<dict>") -> TabularMDP:
         raise err("gamma", f"expected a number in [0, 1], got {g!r}")
     S, states = _labels(doc["states"], "states", err)
     A, actions = _labels(doc["actions"], "actions", err)
+    if S * A > MAX_ENTRIES:  # refuse before allocating (R, Q, the CSR index are S * A)
+        raise err("states", f"{S} states x {A} actions = {S * A:,} state-action pairs is "
+                  f"more than this reads ({MAX_ENTRIES:,})")
+    if "P" in doc and A * S * S > MAX_ENTRIES:
+        raise err("P", f"a dense P of {A} x {S} x {S} = {A * S * S:,} entries is more than "
+                  f"this reads ({MAX_ENTRIES:,}); give sparse 'transitions' instead")
     has_t, has_p = "transitions" in doc, "P" in doc
     if has_t == has_p:
         raise err("transitions", "give exactly one of 'transitions' or 'P'")
@@ -161,8 +173,9 @@ def from_dict(doc: Any, where: str = "<dict>") -> TabularMDP:
         mask = _array(m, (S, A), "action_mask", err, dtype=bool)
     grid = doc.get("grid")
     if grid is not None and not (isinstance(grid, list) and len(grid) == 2 and
-                                 all(isinstance(x, int) for x in grid)):
-        raise err("grid", f"expected [rows, cols], got {grid!r}")
+                                 all(isinstance(x, int) and not isinstance(x, bool) and x >= 1
+                                     for x in grid)):
+        raise err("grid", f"expected [rows, cols], two positive integers, got {grid!r}")
     name = doc.get("name", Path(where).stem)
     if not isinstance(name, str):
         raise err("name", f"expected a string, got {name!r}")
@@ -183,11 +196,22 @@ def load_json(path: str | os.PathLike) -> TabularMDP:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such MDP file: {path}")
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise ValueError(f"{path}: {size:,} bytes is more than this reads "
+                         f"({MAX_FILE_BYTES:,})")
     try:
-        doc = json.loads(path.read_text())
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
+                         f"offset {exc.start}); save it as UTF-8 JSON") from None
+    try:
+        doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: "
                          f"{exc.msg})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: nested too deeply to be an MDP file") from None
     return from_dict(doc, str(path))
 
 

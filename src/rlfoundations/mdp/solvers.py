@@ -453,9 +453,20 @@ def policy_iteration(
     Starts from ``policy`` (default: uniform over the available actions, which is proper
     in episodic MDPs where any policy that tries every action reaches a terminal state) and
     stops when the policy no longer changes; ``iterations`` counts evaluations.
+    ``max_iter=0`` evaluates the starting policy only: no improvement, that policy returned.
     """
+    if max_iter < 0:
+        raise ValueError(f"max_iter must be >= 0, got {max_iter}")
     A = mdp.A
     pi = uniform_policy(mdp.q_mask) if policy is None else mdp.check_policy(policy)
+    if max_iter == 0:
+        ev = policy_evaluation(mdp, pi, method="exact")
+        res = _final(mdp, ev.V, iterations=0, bound=np.inf, converged=False,
+                     method="policy-iteration")
+        res.policy = pi
+        if mdp.gamma < 1.0:
+            res.bound = res.residual / (1.0 - mdp.gamma)
+        return res
     current = None
     converged, k = False, 0
     for step in range(1, max_iter + 1):  # a loop over policies, each step vectorized

@@ -1,0 +1,324 @@
+"""Issue 9, items 3 to 5: the audit's faults, each a test (docs/reliability.md lists them).
+
+The faulty envs live in tests/faulty_envs.py, registered on import, so spawned workers find
+them by id ("tests.faulty_envs:Raising-v0")."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rlfoundations.cli import main
+from rlfoundations.experiments.sweep import Job, check_ray_address, grid, make_jobs, run_jobs
+
+ROOT = Path(__file__).resolve().parents[1]
+RLF = [sys.executable, "-m", "rlfoundations"]
+TINY = ["--set", "eval_every=0", "--set", "eval_episodes=2"]
+RAISING = "tests.faulty_envs:Raising-v0"
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _one_line(err: str) -> str:
+    lines = [x for x in err.strip().splitlines() if x.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("rlf: error: ") and "Traceback" not in err
+    return lines[0]
+
+
+# ------------------------------------------------------------ 3. sweeps outlive trials
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_failing_trial_is_recorded_and_the_others_reported(tmp_path, capsys, workers):
+    out = tmp_path / "sw"
+    argv = ["sweep", "reinforce", "--grid", f"env=CartPole-v1,{RAISING}", "--set",
+            "episodes=40", *TINY, "--seeds", "1", "--workers", workers, "--out", str(out)]
+    assert main(argv) == 1  # finished, with a failed trial
+    text = capsys.readouterr().out
+    assert "RuntimeError: the simulator lost its state after 300 steps" in text
+    assert "env=CartPole-v1" in text and "did not finish" in text
+    saved = json.loads((out / "sweep.json").read_text())
+    status = {r["label"]: r["status"] for r in saved["results"]}
+    assert status == {"env=CartPole-v1": "ok", f"env={RAISING}": "failed"}
+    assert saved["finished"] == 1 and saved["failed"] == 1
+    bad = out / f"env={RAISING}" / "seed0"
+    assert "the simulator lost its state" in (bad / "traceback.txt").read_text()
+    good = out / "env=CartPole-v1" / "seed0" / "summary.json"
+    stamp = good.stat().st_mtime_ns
+    assert main(argv) == 1  # a rerun retries only the failed job
+    assert good.stat().st_mtime_ns == stamp
+    assert "Traceback" in (bad / "traceback.txt").read_text()
+
+
+def test_a_worker_that_dies_is_retried_then_recorded(tmp_path):
+    jobs = make_jobs("reinforce", grid({"env": ["CartPole-v1",
+                                                "tests.faulty_envs:Crashing-v0"]}),
+                     range(1), tmp_path, common={"episodes": 10, "eval_every": 0,
+                                                 "eval_episodes": 2})
+    results = run_jobs(jobs, tmp_path, workers=2, progress=False)
+    assert [r["status"] for r in results] == ["ok", "failed"]
+    assert "died 3 times" in results[1]["error"] and "exit code 17" in results[1]["error"]
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids += [int(x) for x in (task / "children").read_text().split()]
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def _long_sweep(out: Path, seeds: int = 4) -> subprocess.Popen:
+    return subprocess.Popen(
+        [*RLF, "sweep", "reinforce", "--set", "episodes=100000", *TINY, "--seeds", str(seeds),
+         "--workers", "2", "--out", str(out)], env=_env(), cwd=out.parent,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _wait_for(cond, timeout: float = 60.0) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.2)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("to_group", [False, True], ids=["parent", "terminal"])
+def test_ctrl_c_starts_nothing_new_and_running_jobs_save(tmp_path, to_group):
+    out = tmp_path / "sw"
+    proc = _long_sweep(out)
+    runs = [out / "default" / f"seed{i}" for i in range(4)]
+    _wait_for(lambda: all((r / "progress.csv").is_file() for r in runs[:2]))
+    if to_group:  # a terminal's Ctrl-C reaches the whole process group
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    for r in runs[:2]:
+        summary = json.loads((r / "summary.json").read_text())
+        assert summary["interrupted"] and (r / "model.safetensors").is_file()
+    assert not runs[2].exists() and not runs[3].exists()  # queued jobs never started
+    assert json.loads((out / "sweep.json").read_text())["finished"] == 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_end_when_the_parent_is_killed(tmp_path):
+    out = tmp_path / "sw"
+    proc = _long_sweep(out, seeds=2)
+    _wait_for(lambda: all((out / "default" / f"seed{i}" / "progress.csv").is_file()
+                          for i in range(2)))
+    workers = [k for k in _children(proc.pid) if _alive(k)]
+    assert len(workers) >= 2
+    proc.kill()
+    proc.communicate(timeout=30)  # stdout closes: no worker holds it open
+    _wait_for(lambda: not any(_alive(w) for w in workers), timeout=30)
+    for i in range(2):  # SIGTERM from the parent's death: each saved what it did
+        summary = out / "default" / f"seed{i}" / "summary.json"
+        assert json.loads(summary.read_text())["interrupted"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--grid", "lr=0.001,1e-3"], "--grid lr: 0.001 and 1e-3 are the same value"),
+    (["--grid", "lr=0.001", "--grid", "lr=0.002"], "--grid lr is given twice"),
+    (["--set", "seed=5"], "setting 'seed' cannot be swept or set"),
+    (["--grid", "seed=1,2"], "setting 'seed' cannot be swept or set"),
+    (["--grid", "episodes=5", "--set", "episodes=10"],
+     "setting 'episodes' is both a --grid axis and a --set value"),
+    (["--grid", "env=a/b,a_b"], "would write the same run directory"),
+])
+def test_sweep_grid_mistakes_are_named(tmp_path, capsys, argv, message):
+    assert main(["sweep", "reinforce", *argv, "--out", str(tmp_path / "sw")]) == 2
+    assert message in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "sw").exists()
+
+
+def test_a_diverged_run_is_a_finished_result(tmp_path):
+    job = Job("reinforce", {"episodes": 2}, "default", 0, str(tmp_path / "r"))
+    run = Path(job.run_dir)
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"algo": "reinforce", "episodes": 2,
+                                                 "seed": 0}))
+    (run / "summary.json").write_text(json.dumps({"episodes": 2, "diverged": True}))
+    from rlfoundations.experiments.sweep import _done
+
+    assert _done(job)["status"] == "diverged"
+
+
+# ------------------------------------------------------------------- 4. Ray (fast part)
+def test_ray_address_nobody_listens_on_fails_fast(capsys):
+    t0 = time.monotonic()
+    with pytest.raises(ValueError, match="no Ray cluster at 127.0.0.1:1"):
+        check_ray_address("127.0.0.1:1")
+    assert main(["sweep", "reinforce", "--backend", "ray", "--ray-address", "127.0.0.1:1",
+                 "--out", "/nonexistent-never-made"]) == 2
+    assert "no Ray cluster at 127.0.0.1:1" in _one_line(capsys.readouterr().err)
+    assert time.monotonic() - t0 < 15
+
+
+# ------------------------------------------------------------ 5. every OS error is one line
+def _raise(err: int):
+    def f(*args, **kwargs):
+        raise OSError(err, os.strerror(err), str(args[0]) if args else None)
+    return f
+
+
+@pytest.mark.parametrize("err", [errno.EROFS, errno.ENOSPC])
+@pytest.mark.parametrize("argv", [
+    ["train", "reinforce", "--episodes", "2", "--eval-episodes", "2"],
+    ["mdp", "solve", "three-state", "--plot", "{tmp}/v.png"],
+    ["sweep", "reinforce", "--set", "episodes=2", *TINY, "--seeds", "1", "--workers", "1",
+     "--out", "{tmp}/sw"],
+], ids=["train", "mdp-plot", "sweep"])
+def test_read_only_and_full_disk_are_one_line(tmp_path, monkeypatch, capsys, err, argv):
+    import tempfile
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(tempfile, "mkstemp", _raise(err))  # every atomic write
+    monkeypatch.setattr(Path, "mkdir", _raise(err))
+    assert main([a.replace("{tmp}", str(tmp_path)) for a in argv]) == 2
+    assert os.strerror(err) in _one_line(capsys.readouterr().err)
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs /proc")
+def test_a_real_unwritable_place_is_one_line(capsys):
+    assert main(["train", "reinforce", "--episodes", "2", "--run-dir", "/proc/rlf/run"]) == 2
+    assert "(/proc/rlf" in _one_line(capsys.readouterr().err)
+
+
+def test_run_dir_or_out_naming_a_file(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["train", "reinforce", "--episodes", "2", "--run-dir", str(f)]) == 2
+    assert str(f) in _one_line(capsys.readouterr().err)
+    assert main(["sweep", "reinforce", "--out", str(f)]) == 2
+    assert f"--out {f} is a file" in _one_line(capsys.readouterr().err)
+    assert f.read_text() == "x"
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+    (b'{"gamma": 0.9, "states": 1000000000, "actions": 2, "transitions": [[0, 0, 0, 1]]}',
+     "1,000,000,000 state-action pairs is more than this reads"),
+    (b'{"gamma": 0.9, "name": "\xff\xfe"}', "not UTF-8 text"),
+    (b'{"gamma": 0.9, "states": 2, "actions": 1, "P": [[[1, 0], [0, 1]]], "R": [[0], [0]],'
+     b' "grid": [true, true]}', "'grid': expected [rows, cols], two positive integers"),
+])
+def test_hostile_mdp_files_are_one_line(tmp_path, capsys, content, message):
+    path = tmp_path / "m.json"
+    path.write_bytes(content)
+    assert main(["mdp", "solve", str(path)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert message in line and str(path) in line
+
+
+def test_non_utf8_preset_names_the_file(tmp_path, capsys):
+    path = tmp_path / "p.json"
+    path.write_bytes(b'{"lr": "\xff"}')
+    assert main(["train", "reinforce", "--preset", str(path)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(path) in line and "not UTF-8" in line
+
+
+@pytest.mark.parametrize("env", ["Blackjack-v1", "tests.faulty_envs:DictObs-v0"])
+def test_unsupported_spaces_are_named(capsys, env):
+    assert main(["train", "reinforce", "--env", env, "--no-save"]) == 2
+    line = _one_line(capsys.readouterr().err.splitlines()[-1])
+    assert "is not supported" in line and "observation space" in line
+
+
+@pytest.mark.parametrize("seed", ["-1", "99999999999999999999"])
+@pytest.mark.parametrize("cmd", [["train", "reinforce"], ["experiment", "gradient-variance"],
+                                 ["experiment", "variance"]])
+def test_bad_seeds_name_the_setting(capsys, cmd, seed):
+    argv = [*cmd, f"--seed={seed}"] if cmd[0] == "train" or cmd[1] != "variance" else [
+        *cmd, f"--seeds={seed}"]
+    assert main(argv) == 2
+    assert "seed" in _one_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["mdp", "solve", "gridworld", "--tol", "abc"],
+     "Error parsing --tol: could not convert string to float: 'abc'"),
+    (["mdp", "solve", "gridworld", "--methd", "x"], "perhaps you meant --method"),
+    (["mdp", "solve"], "Missing from rlf mdp solve: NAME|FILE"),
+    (["sweep", "ppo", "--workers", "x"], "Error parsing --workers"),
+    (["train", "ppo", "--lr", "fast"], "Error parsing --lr"),
+    (["experiment", "variance", "--backend", "slurm"], "--backend"),
+])
+def test_tyro_parse_errors_are_one_line(capsys, argv, message):
+    assert main(argv) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert message in line and "--help)" in line
+
+
+def test_help_stays_whole(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["mdp", "solve", "--help"])
+    assert exc.value.code == 0
+    assert len(capsys.readouterr().out.splitlines()) > 10
+
+
+def test_mdp_solve_iterations_zero(capsys):
+    assert main(["mdp", "solve", "gridworld", "--iterations", "0"]) == 0
+    text = capsys.readouterr().out
+    assert "gamma = 1" not in text and "gamma=0.9" in text
+    assert main(["mdp", "solve", "three-state", "--method", "policy-iteration",
+                 "--iterations", "0", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["iterations"] == 0
+    from rlfoundations.mdp import examples, uniform_policy
+
+    mdp = examples.make("three-state")
+    assert doc["policy"] == uniform_policy(mdp.q_mask).tolist()  # no improvement made
+
+
+def test_closed_stdout_is_not_an_error(tmp_path):
+    n = 30_000  # a --json of V for 30k states: far more than a pipe holds
+    doc = {"gamma": 0.5, "states": n, "actions": 1,
+           "transitions": [[s, 0, s, 1.0, 1.0] for s in range(n)]}
+    (tmp_path / "big.json").write_text(json.dumps(doc))
+    proc = subprocess.Popen([*RLF, "mdp", "solve", str(tmp_path / "big.json"), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env())
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.read(10)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(60) == 0 and err == b""
+
+
+def test_variance_checks_the_budget_before_training(tmp_path, capsys):
+    assert main(["experiment", "variance", "--env", "Pendulum-v1", "--episodes", "20",
+                 "--last", "5", "--out", str(tmp_path / "v")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "episodes (20) must be a multiple of episodes_per_update (16" in line
+    assert not (tmp_path / "v" / "runs").exists()
+
+
+@pytest.mark.xfail(reason="trainer.py (the lead's): a run whose env raises keeps only "
+                   "config.json", strict=False)
+def test_env_that_raises_keeps_what_was_done(tmp_path):
+    from rlfoundations.trainer import train
+
+    with pytest.raises(RuntimeError):
+        train("reinforce", env=RAISING, episodes=100, eval_every=0, eval_episodes=2,
+              run_dir=str(tmp_path / "r"), quiet=True)
+    assert (tmp_path / "r" / "progress.csv").is_file()
