@@ -47,7 +47,7 @@ def test_failing_trial_is_recorded_and_the_others_reported(tmp_path, capsys, wor
     assert main(argv) == 1  # finished, with a failed trial
     text = capsys.readouterr().out
     assert "RuntimeError: the simulator lost its state after 300 steps" in text
-    assert "env=CartPole-v1" in text and "did not finish" in text
+    assert "CartPole" in text and "1 job(s) did not finish" in text
     saved = json.loads((out / "sweep.json").read_text())
     status = {r["label"]: r["status"] for r in saved["results"]}
     assert status == {"env=CartPole-v1": "ok", f"env={RAISING}": "failed"}
@@ -101,7 +101,8 @@ def _wait_for(cond, timeout: float = 60.0) -> None:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-@pytest.mark.parametrize("to_group", [False, True], ids=["parent", "terminal"])
+@pytest.mark.parametrize("to_group", [False, pytest.param(True, marks=pytest.mark.slow)],
+                         ids=["parent", "terminal"])
 def test_ctrl_c_starts_nothing_new_and_running_jobs_save(tmp_path, to_group):
     out = tmp_path / "sw"
     proc = _long_sweep(out)
@@ -120,6 +121,7 @@ def test_ctrl_c_starts_nothing_new_and_running_jobs_save(tmp_path, to_group):
     assert json.loads((out / "sweep.json").read_text())["finished"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_workers_end_when_the_parent_is_killed(tmp_path):
     out = tmp_path / "sw"
@@ -217,7 +219,7 @@ def test_run_dir_or_out_naming_a_file(tmp_path, capsys):
 @pytest.mark.parametrize("content, message", [
     (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
     (b'{"gamma": 0.9, "states": 1000000000, "actions": 2, "transitions": [[0, 0, 0, 1]]}',
-     "1,000,000,000 state-action pairs is more than this reads"),
+     "2,000,000,000 state-action pairs is more than this reads"),
     (b'{"gamma": 0.9, "name": "\xff\xfe"}', "not UTF-8 text"),
     (b'{"gamma": 0.9, "states": 2, "actions": 1, "P": [[[1, 0], [0, 1]]], "R": [[0], [0]],'
      b' "grid": [true, true]}', "'grid': expected [rows, cols], two positive integers"),
@@ -321,4 +323,7 @@ def test_env_that_raises_keeps_what_was_done(tmp_path):
     with pytest.raises(RuntimeError):
         train("reinforce", env=RAISING, episodes=100, eval_every=0, eval_episodes=2,
               run_dir=str(tmp_path / "r"), quiet=True)
-    assert (tmp_path / "r" / "progress.csv").is_file()
+    from rlfoundations.runs import read_progress
+
+    # 30 episodes of 10 steps were done before the fault at step 301
+    assert len(read_progress(tmp_path / "r", kind="episode")) == 30

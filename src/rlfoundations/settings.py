@@ -31,7 +31,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
-from annotated_types import Ge, Gt, Interval, Lt, MinLen
+from annotated_types import Ge, Gt, Interval, Le, Lt, MinLen
 from pydantic import AllowInfNan
 
 # Range-carrying types: the one place a setting's valid values are written down.
@@ -42,6 +42,7 @@ Unit = Annotated[float, Interval(ge=0, le=1)]  # gamma, lambda: [0, 1]
 Count = Annotated[int, Ge(1)]
 NonNegativeInt = Annotated[int, Ge(0)]
 Seed = Annotated[int, Ge(0), Lt(2**31)]  # evaluation envs use seed + 10000
+SeedCount = Annotated[int, Ge(1), Le(10_000)]  # seeds of a sweep: one run directory each
 Layers = Annotated[tuple[Count, ...], MinLen(1)]
 
 # Targets for envs whose Gymnasium spec has no reward_threshold.

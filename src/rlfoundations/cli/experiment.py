@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from rlfoundations.runs import clean_json
-from rlfoundations.settings import Count, NonNegative, Seed, Unit, check
+from rlfoundations.settings import Count, NonNegative, Seed, SeedCount, Unit, check
 
 
 def _fmt_summary(d: dict) -> str:
@@ -28,10 +28,10 @@ def variance_main(argv: list[str], prog: str) -> int:
     console = Console()
     if "failed" in result:
         for r in result["failed"]:
-            console.print(f"{r.get('status')}: {r['label']} seed {r['seed']}: "
-                          f"{r.get('error', 'did not finish')}", markup=False, highlight=False)
-        console.print(f"{len(result['failed'])} run(s) did not finish, so no statistics; "
-                      "rerun the same command to retry them", markup=False)
+            print(f"{r.get('status')}: {r['label']} seed {r['seed']}: "
+                  f"{r.get('error', 'did not finish')}")
+        print(f"{len(result['failed'])} run(s) did not finish, so no statistics; "
+              "rerun the same command to retry them")
         return 1
     table = Table(title=f"REINFORCE on {s.env}, {s.seeds} seeds x {s.episodes} episodes")
     for col in ("returns", f"final (last {s.last}) mean [95% CI]", "IQM", "std across seeds",
@@ -147,7 +147,7 @@ class SweepSettings:
     """An axis KEY=V1,V2,... (repeatable); values are JSON (true, 0.001, [64,64]) or text."""
     set: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """A fixed setting KEY=VALUE for every run (repeatable)."""
-    seeds: Count = 3
+    seeds: SeedCount = 3
     """Seeds per configuration (0 .. seeds-1)."""
     workers: Count = 2
     """Runs in parallel."""
@@ -245,8 +245,8 @@ def sweep_main(argv: list[str], prog: str) -> int:
     console.print(table)
     for r in failures:
         tb = f"; traceback in {r['run_dir']}/traceback.txt" if status_of(r) == "failed" else ""
-        console.print(f"{status_of(r)}: {r['label']} seed {r['seed']}: "
-                      f"{r.get('error', 'did not finish')}{tb}", markup=False, highlight=False)
+        print(f"{status_of(r)}: {r['label']} seed {r['seed']}: "  # one line each: greppable
+              f"{r.get('error', 'did not finish')}{tb}")
     missing = s.seeds * len(configs) - len(results)
     print(f"runs and sweep.json in {s.out}"
           + (f"; {len(failures) + missing} job(s) did not finish: rerun the same command to "

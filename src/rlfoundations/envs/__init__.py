@@ -33,9 +33,22 @@ def _native(env_id: str):
 
 
 def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
-    """The registered spec of ``env_id``; Gymnasium's error plus a hint when unknown."""
+    """The registered spec of ``env_id``; Gymnasium's error plus a hint when unknown.
+
+    ``"module:Env-v0"`` (Gymnasium's form for envs of another package) imports ``module``
+    first, as ``gym.make`` does; worker processes find such envs by their id alone."""
+    name = env_id
+    if ":" in env_id:
+        import importlib
+
+        module, _, name = env_id.partition(":")
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise ValueError(f"environment {env_id!r}: cannot import {module!r} ({exc})"
+                             ) from None
     try:
-        return gym.spec(env_id)
+        return gym.spec(name)
     except gym.error.Error as exc:
         raise ValueError(
             f"unknown environment {env_id!r}: {str(exc).rstrip('.?')}. "

@@ -203,6 +203,8 @@ def run_jobs(jobs: list[Job], out: str | Path, workers: int | None = None,
     workers = max(1, os.cpu_count() or 1) if workers is None else workers
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if backend == "ray" and ray_address:
+        check_ray_address(ray_address)  # before anything else: Ray would wait for minutes
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a folder")
@@ -444,8 +446,6 @@ def _run_ray(jobs: list[Job], todo: list[int], workers: int, record: Record, bar
         raise ValueError("backend 'ray' needs Ray: pip install 'rlfoundations[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
-        if address:
-            check_ray_address(address)
         try:
             if address:  # an existing cluster: its own resources, none may be given
                 ray.init(address=address, include_dashboard=False, log_to_driver=False)

@@ -24,7 +24,7 @@ from scipy import stats as sps
 from rlfoundations.experiments import stats
 from rlfoundations.experiments.sweep import make_jobs, run_jobs, status_of
 from rlfoundations.runs import read_progress, write_json
-from rlfoundations.settings import Count, NonNegativeInt, check
+from rlfoundations.settings import Count, NonNegativeInt, SeedCount, check
 
 ARMS = {"normalized": True, "raw": False}
 
@@ -35,7 +35,7 @@ class VarianceSettings:
 
     env: str = "CartPole-v1"
     """Gymnasium environment id."""
-    seeds: Count = 10
+    seeds: SeedCount = 10
     """Seeds per arm (the same seeds in both arms)."""
     episodes: Count = 500
     """Training episodes per run."""
