@@ -61,13 +61,15 @@ def _one_line(box: str, prog: str) -> str:
     sections: list[list[str]] = [[]]
     for raw in box.splitlines():
         line = raw.strip()
-        if not line or line[0] in "╭╰":
+        if not line or line[0] in "╭╰+":  # top and bottom (rich draws ASCII off a tty)
             continue
-        inner = line.strip("│").strip()
-        if inner and set(inner) <= set("─├┤ "):
+        inner = line.strip("│|").strip()
+        if inner and set(inner) <= set("─├┤-+ "):
             sections.append([])
         elif inner:
             sections[-1].append(inner)
+    if not any(x.strip()[:1] in ("╭", "+") for x in box.splitlines()) and len(sections) > 1:
+        sections = sections[1:]  # no border (not a terminal): the title is a section of its own
     first = sections[0] or ["cannot parse the options"]
     text = f"{first[0]} {first[1]}" if first[0].endswith(":") and len(first) > 1 else (
         " ".join(first))
