@@ -75,7 +75,7 @@ def test_train_pendulum_uses_gaussian_policy(tmp_path, capsys):
     (["--lr", "inf"], "setting 'lr': input should be a finite number"),
     (["--episodes-per-update", "3", "--num-envs", "2"], "must be a positive multiple of num_envs"),
     (["--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
-    (["--env", "Taxi-v4"], "observations must be a flat Box"),
+    (["--env", "Taxi-v4"], "observation space Discrete(500) is not supported"),
     (["--policy", "gaussian"], "a gaussian policy does not fit the action space Discrete(2)"),
     (["--env", "Pendulum-v1", "--policy", "categorical"], "categorical policy does not fit"),
 ])

@@ -78,7 +78,7 @@ def test_shipped_recycling_robot():
     ({"terminal": "a"}, r"field 'terminal': expected a list of states, got 'a'"),
     ({"terminal": ["q"]}, r"field 'terminal': unknown state 'q'"),
     ({"action_mask": [[1, 1], [1, 1]]}, r"field 'action_mask': expected an \(S, A\) list"),
-    ({"grid": [2]}, r"field 'grid': expected \[rows, cols\], got \[2\]"),
+    ({"grid": [2]}, r"field 'grid': expected \[rows, cols\], two positive integers, got \[2\]"),
     ({"name": 5}, r"field 'name': expected a string, got 5"),
 ])
 def test_malformed_fields(patch, pattern):

@@ -104,7 +104,7 @@ def _tyro_one_line() -> Iterator[None]:
         sys.stderr.write(buf.getvalue())  # warnings of a successful parse
         return result
 
-    tyro.cli = cli  # type: ignore[assignment]
+    tyro.cli = cli
     try:
         yield
     finally:
