@@ -181,3 +181,22 @@ def test_tensorboard_logs_the_usual_keys(tmp_path):
     returns = [e.value for e in acc.Scalars("charts/episodic_return")]
     csv_returns = [r["return"] for r in read_progress(run, "episode")]
     np.testing.assert_allclose(returns, csv_returns, rtol=1e-5)
+
+
+def test_a_sweep_continues_an_unfinished_run_from_its_checkpoint(tmp_path):
+    """A job whose folder holds its own run with a checkpoint but no summary (killed) is
+    resumed, not started over: the rows already written keep their wall times."""
+    from rlfoundations.experiments.sweep import make_jobs, run_jobs
+
+    jobs = make_jobs("reinforce", [{}], range(1), tmp_path,
+                     common={"episodes": 6, "eval_episodes": 2, "checkpoint_every": 2})
+    run_jobs(jobs, tmp_path, workers=1, progress=False)
+    run = tmp_path / "default" / "seed0"
+    rows = read_progress(run)
+    (run / "summary.json").unlink()  # as if killed after its last checkpoint
+    results = run_jobs(jobs, tmp_path, workers=1, progress=False)
+    assert results[0]["episodes"] == 6
+    def same(rs):  # NaN as None (NaN != NaN); wall times kept
+        return [{k: None if v != v else v for k, v in r.items()} for r in rs]
+
+    assert same(read_progress(run)) == same(rows)  # the same rows, wall times too: resumed

@@ -31,7 +31,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
-from annotated_types import Ge, Gt, Interval, Lt, MinLen
+from annotated_types import Ge, Gt, Interval, Le, Lt, MinLen
 from pydantic import AllowInfNan
 
 # Range-carrying types: the one place a setting's valid values are written down.
@@ -42,6 +42,7 @@ Unit = Annotated[float, Interval(ge=0, le=1)]  # gamma, lambda: [0, 1]
 Count = Annotated[int, Ge(1)]
 NonNegativeInt = Annotated[int, Ge(0)]
 Seed = Annotated[int, Ge(0), Lt(2**31)]  # evaluation envs use seed + 10000
+SeedCount = Annotated[int, Ge(1), Le(10_000)]  # seeds of a sweep: one run directory each
 Layers = Annotated[tuple[Count, ...], MinLen(1)]
 
 # Targets for envs whose Gymnasium spec has no reward_threshold.
@@ -340,9 +341,14 @@ def load_preset(cls: type[TrainSettings], env: str, preset: str | None) -> dict:
                 f"preset {preset!r} is neither a file nor a built-in {algo} preset "
                 f"({', '.join(sorted(builtin)) or 'none'})")
         try:
-            values = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            values = json.loads(path.read_bytes().decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"preset file {path}: not UTF-8 text (byte "
+                             f"{exc.object[exc.start]:#04x} at offset {exc.start})") from None
+        except json.JSONDecodeError as exc:
             raise ValueError(f"preset file {path}: not valid JSON ({exc})") from None
+        except RecursionError:
+            raise ValueError(f"preset file {path}: nested too deeply") from None
         if not isinstance(values, dict):
             raise ValueError(f"preset file {path}: expected a JSON object of settings")
         where = f"preset file {path}"
