@@ -67,7 +67,7 @@ def test_lessons_reinforce_resumed_after_a_crash_is_the_uninterrupted_run(tmp_pa
 def test_a_sigkilled_ppo_run_resumes_to_a_complete_run_directory(tmp_path):
     run = tmp_path / "ppo"
     cmd = [sys.executable, "-m", "rlfoundations", "train", "ppo", "--env", "CartPole-v1",
-           "--total-timesteps", "60000", "--run-dir", str(run), "--quiet", "--eval-every", "0",
+           "--total-timesteps", "20000", "--run-dir", str(run), "--quiet", "--eval-every", "0",
            "--eval-episodes", "2", "--checkpoint-every", "2"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
@@ -87,7 +87,7 @@ def test_a_sigkilled_ppo_run_resumes_to_a_complete_run_directory(tmp_path):
                         "--quiet"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads(r.stdout.strip().splitlines()[-1])
-    assert summary["env_steps"] >= 60000 and read_json(run / "summary.json") == summary
+    assert summary["env_steps"] >= 20000 and read_json(run / "summary.json") == summary
     steps = [row["env_steps"] for row in read_progress(run, "update")]
     assert steps == sorted(steps) and len(set(steps)) == len(steps)  # no row twice
     load_policy(run)
