@@ -200,3 +200,64 @@ def test_a_sweep_continues_an_unfinished_run_from_its_checkpoint(tmp_path):
         return [{k: None if v != v else v for k, v in r.items()} for r in rs]
 
     assert same(read_progress(run)) == same(rows)  # the same rows, wall times too: resumed
+
+
+def test_ctrl_c_in_the_middle_of_a_batch_keeps_the_last_boundary_checkpoint(tmp_path):
+    """A Ctrl-C during an update: the batch was collected but not logged. The checkpoint
+    must stay the last one written at a batch boundary, so that a resumed run logs every
+    episode once and ends with its budget (a review found the counters out of step)."""
+    run = tmp_path / "r"
+    s = settings_for("ppo", env="CartPole-v1", total_timesteps=4096, run_dir=str(run),
+                     quiet=True, checkpoint_every=1, normalize_obs=True,
+                     normalize_reward=True, n_steps=128, num_envs=4, eval_episodes=2)
+    trainer = Trainer(s)
+    real, calls = trainer.agent.update, []
+
+    def update(batch):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(batch)
+
+    trainer.agent.update = update
+    assert trainer.run()["interrupted"] is True
+    from rlfoundations import checkpoint
+
+    tensors, state = checkpoint.load(run / CHECKPOINT_FILE)
+    assert state["agent"]["env_steps"] == state["run"]["env_steps"]  # in step
+    assert len(tensors["returns"]) == state["agent"]["episodes"]
+    summary = resume(run, quiet=True)
+    episodes = read_progress(run, "episode")
+    assert summary["episodes"] == len(episodes)
+    assert [r["episode"] for r in episodes] == list(range(1, len(episodes) + 1))
+    assert summary["env_steps"] >= 4096
+
+
+def test_after_divergence_the_model_keeps_the_statistics_it_was_trained_with(tmp_path):
+    """The last good checkpoint's weights and its observation statistics go together."""
+    from safetensors.torch import load_file
+
+    from rlfoundations import checkpoint
+
+    run = tmp_path / "d"
+    s = settings_for("ppo", env="CartPole-v1", total_timesteps=8192, run_dir=str(run),
+                     quiet=True, checkpoint_every=2, normalize_obs=True, n_steps=128,
+                     num_envs=4, eval_episodes=2)
+    trainer = Trainer(s)
+    real, calls = trainer.agent.update, []
+
+    def update(batch):
+        metrics = real(batch)
+        calls.append(1)
+        if len(calls) == 5:
+            with torch.no_grad():
+                next(trainer.agent.policy.parameters()).fill_(float("nan"))
+        return metrics
+
+    trainer.agent.update = update
+    assert trainer.run()["diverged"] is True
+    saved, _ = checkpoint.load(run / CHECKPOINT_FILE)
+    model = load_file(run / MODEL_FILE)
+    for key in ("obs_norm.mean", "obs_norm.var", "obs_norm.count",
+                "policy.net.0.weight"):
+        assert torch.equal(model[key], saved[key]), key

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import shutil
 import signal
 import sys
 import threading
@@ -126,6 +127,7 @@ class Trainer:
         self.log = ProgressLog(self.run_dir / "progress.csv" if self.run_dir else None, columns)
         self.state = RunState(next_eval=s.eval_every or None)
         self._last_good: dict[str, torch.Tensor] | None = None
+        self._at_boundary = True
         self.tensorboard = _tensorboard(self.run_dir) if s.tensorboard and self.run_dir else None
         if resume:
             self._restore()
@@ -156,15 +158,32 @@ class Trainer:
         elif ours:  # overwrite: remove the old run's files (only ours), so runs never mix
             for f in ours:
                 (run_dir / f).unlink()
+            if (run_dir / "tensorboard").is_dir():
+                shutil.rmtree(run_dir / "tensorboard")
         run_dir.mkdir(parents=True, exist_ok=True)
         return run_dir
 
     # ------------------------------------------------------------------ checkpoints
+    def _snapshot(self) -> dict[str, torch.Tensor]:
+        """The model as saved: the networks and the observation normalizer's statistics."""
+        tensors = {f"{name}.{k}": v.detach().clone() for name, m in self.agent.modules().items()
+                   for k, v in m.state_dict().items()}
+        return tensors | model_extras(self.agent.policy)
+
+    def _use_snapshot(self, snapshot: dict[str, torch.Tensor]) -> None:
+        for name, m in self.agent.modules().items():
+            prefix = f"{name}."
+            m.load_state_dict({k[len(prefix):]: v for k, v in snapshot.items()
+                               if k.startswith(prefix)})
+        norm = getattr(self.agent.policy, "obs_normalizer", None)
+        if norm is not None:
+            norm.load_state_dict({k[len("obs_norm."):]: v.numpy() for k, v in snapshot.items()
+                                  if k.startswith("obs_norm.")})
+
     def _checkpoint(self) -> None:
-        """Write run_dir/checkpoint.safetensors: everything the run needs to continue."""
-        self._last_good = {k: v.detach().clone() for name, m in self.agent.modules().items()
-                           for k, v in ((f"{name}.{k}", v)
-                                        for k, v in m.state_dict().items())}
+        """Write run_dir/checkpoint.safetensors: everything the run needs to continue (only
+        ever at a batch boundary, where the counters, the log and the RNGs agree)."""
+        self._last_good = self._snapshot()
         self.state.checkpoint_at = self.state.env_steps
         if self.run_dir is None:
             return
@@ -183,11 +202,14 @@ class Trainer:
     def _restore(self) -> None:
         assert self.run_dir is not None
         tensors, state = checkpoint.load(self.run_dir / CHECKPOINT_FILE)
+        where = self.run_dir / CHECKPOINT_FILE
         try:
+            if len(state["envs"]) != len(rng_states(self.envs)):
+                raise ValueError(f"it was written for {len(state['envs'])} envs")
             self.agent.load_checkpoint(tensors, state["agent"])
-        except (RuntimeError, KeyError) as exc:
-            raise ValueError(f"{self.run_dir / CHECKPOINT_FILE} does not match the settings "
-                             f"in config.json ({str(exc).splitlines()[0]})") from None
+        except (RuntimeError, KeyError, ValueError) as exc:
+            raise ValueError(f"{where} does not match the settings in config.json "
+                             f"({str(exc).splitlines()[0]})") from None
         torch.set_rng_state(tensors["rng.torch"])
         set_rng_states(self.envs, state["envs"])
         self.collector.seed = state["collector_seed"]
@@ -198,11 +220,13 @@ class Trainer:
             if run[key] is not None:
                 run[key] = tuple(float("nan") if x is None else x for x in run[key])
         self.state = RunState(**run, returns=tensors["returns"].tolist())
-        rows = read_progress(self.run_dir) if (self.run_dir / "progress.csv").is_file() else []
+        if state["progress_rows"] and not (self.run_dir / "progress.csv").is_file():
+            raise FileNotFoundError(f"{self.run_dir / 'progress.csv'} not found: the "
+                                    "checkpoint covers rows of it")
+        rows = read_progress(self.run_dir) if state["progress_rows"] else []
         # the file may hold rows written after the checkpoint: they are done again
         self.log.rows = rows[:state["progress_rows"]]
-        self._last_good = {k: v for k, v in tensors.items()
-                           if k.split(".", 1)[0] in self.agent.modules()}
+        self._last_good = self._snapshot()
 
     # ------------------------------------------------------------------ the loop
     def _evaluate(self) -> None:
@@ -235,6 +259,7 @@ class Trainer:
             if self._last_good is None:
                 self._checkpoint()  # the initial state: a good model to fall back to
             while not agent.finished():
+                self._at_boundary = False  # from here until the batch is logged
                 t0 = time.perf_counter()
                 start = agent.env_steps
                 batch = agent.collect(self.collector)
@@ -264,6 +289,7 @@ class Trainer:
                                                     // s.eval_every)
                     self._evaluate()
                     if s.stop_when_solved and st.solved_at is not None:
+                        self._at_boundary = True  # logged and evaluated: a boundary
                         break
                 progress.update(agent.budget()[1:], st.env_steps, st.train_s, st.returns,
                                 st.last_eval[0])
@@ -276,8 +302,11 @@ class Trainer:
                 elif self.run_dir and (st.updates == 1 or now - last_flush > FLUSH_EVERY_S):
                     self.log.flush()
                     last_flush = time.perf_counter()
+                self._at_boundary = True
             if st.diverged_at is None and st.evaluated_at != agent.env_steps:
+                self._at_boundary = False
                 self._evaluate()  # the final evaluation
+                self._at_boundary = True
         except KeyboardInterrupt:
             interrupted = True
         except Exception as exc:  # an env or a loss that raises: keep what was done, re-raise
@@ -318,10 +347,7 @@ class Trainer:
         if st.diverged_at is not None:
             # the model to keep is the last good checkpoint, not the non-finite one
             assert self._last_good is not None
-            for name, m in self.agent.modules().items():
-                prefix = f"{name}."
-                m.load_state_dict({k[len(prefix):]: v for k, v in self._last_good.items()
-                                   if k.startswith(prefix)})
+            self._use_snapshot(self._last_good)
             summary |= {"diverged": True, "diverged_at_env_steps": st.diverged_at,
                         "model_from_env_steps": st.checkpoint_at}
         if self.run_dir:
@@ -329,7 +355,9 @@ class Trainer:
             self.log.flush()
             save_modules(self.run_dir / MODEL_FILE, self.agent.modules(),
                          model_extras(self.agent.policy))
-            if st.diverged_at is None and error is None:
+            # a checkpoint only where the counters, the log and the RNGs agree: after a Ctrl-C
+            # in the middle of a batch the last one (at a batch boundary) stands
+            if st.diverged_at is None and error is None and self._at_boundary:
                 self._checkpoint()
             write_json(self.run_dir / "summary.json", summary)
         if self.tensorboard is not None:

@@ -275,6 +275,8 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
             if norm is not None:
                 norm.load_state_dict({k[len(name) + 1:]: v.numpy() for k, v in tensors.items()
                                       if k.startswith(name + ".")})
+        if self.reward_scaler is not None:  # the envs restart from a reset: so do the
+            self.reward_scaler.returns[:] = 0.0  # running discounted returns
         block = tensors.get("actor.noise_block")
         self.actor.set_rng_state(state["actor"], None if block is None else block.numpy())
         self.env_steps, self.episodes = int(state["env_steps"]), int(state["episodes"])
