@@ -261,3 +261,12 @@ def test_after_divergence_the_model_keeps_the_statistics_it_was_trained_with(tmp
     for key in ("obs_norm.mean", "obs_norm.var", "obs_norm.count",
                 "policy.net.0.weight"):
         assert torch.equal(model[key], saved[key]), key
+
+
+def test_a_damaged_checkpoint_is_one_line(tmp_path, capsys):
+    run = tmp_path / "r"
+    train("reinforce", episodes=2, run_dir=str(run), quiet=True, eval_episodes=2)
+    (run / CHECKPOINT_FILE).write_bytes(b"\x00garbage")
+    assert main(["train", "--resume", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a readable checkpoint" in err

@@ -26,7 +26,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from rlfoundations.runs import atomic_write
@@ -54,12 +53,6 @@ def load(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
             tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - not a dict
             meta = f.metadata() or {}
         state = json.loads(meta["state"])
-    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({exc})") from None
-    except Exception as exc:  # safetensors raises its own error type on a damaged file
+    except Exception as exc:  # a damaged file: safetensors raises its own error types
         raise ValueError(f"{path}: not a readable checkpoint ({exc})") from None
     return tensors, state
-
-
-def numpy_array(t: torch.Tensor | None) -> np.ndarray | None:
-    return None if t is None else t.numpy()
