@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import tyro
 
-from rlfoundations.settings import ALGORITHM_SETTINGS, check, make_settings, settings_class
+from rlfoundations.settings import ALGORITHM_SETTINGS, make_settings, settings_class
 
 HELP = ("-h", "--help")
 EXIT_DIVERGED = 3
@@ -59,11 +59,11 @@ def main(argv: list[str], prog: str) -> int:
                         return_unknown_args=True)
     defaults = make_settings(cls, **{k: v for k, v in dataclasses.asdict(where).items()
                                      if v is not None})
-    settings = check(tyro.cli(cls, args=argv, prog=prog, default=defaults,
-                              description=(cls.__doc__ or "").strip()))
+    settings = tyro.cli(cls, args=argv, prog=prog, default=defaults,
+                        description=(cls.__doc__ or "").strip())
     from rlfoundations.trainer import Trainer
 
-    trainer = Trainer(settings)
+    trainer = Trainer(settings)  # checks every setting first
     return _report(trainer.run(), trainer.run_dir)
 
 

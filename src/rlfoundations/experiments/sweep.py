@@ -144,7 +144,7 @@ def _run_job(job: Job, run_dir: str | None = None) -> dict:
     Path(where.run_dir, TRACEBACK_FILE).unlink(missing_ok=True)  # from a failed earlier try
     # _done() has checked that whatever is in the folder is this job's own unfinished run:
     # with a checkpoint it continues from there, else it starts over.
-    kwargs = {**where.as_kwargs(), "overwrite": True}
+    kwargs = where.as_kwargs()  # overwrite=True among them
     folder = Path(where.run_dir)
     try:
         if (folder / CHECKPOINT_FILE).is_file() and (folder / "config.json").is_file():
