@@ -39,6 +39,8 @@ class Result:
     time_s: float
     env_steps: int
     eval_mean: float
+    cpu_s: float = float("nan")
+    """This thread's CPU time over the same spans as ``time_s``."""
 
 
 class EvalSchedule:
@@ -84,42 +86,49 @@ class Judge:
     deterministic policy, obs -> actions) and restarts the clock; True once solved."""
 
     def __init__(self, env_id: str, seed: int, act: Callable[[np.ndarray], np.ndarray],
-                 every: int):
+                 every: int, target: float | None = None, episodes: int = EVAL_EPISODES):
         self.env_id, self.seed, self.act = env_id, seed, act
-        self.envs = eval_envs(env_id, 10_000 + seed)
+        self.goal = TARGETS[env_id] if target is None else target
+        self.envs = eval_envs(env_id, 10_000 + seed, episodes)
         self.schedule = EvalSchedule(every)
-        self.train_s, self.env_steps, self.solved = 0.0, 0, False
+        self.train_s, self.cpu_s, self.env_steps, self.solved = 0.0, 0.0, 0, False
         self.eval_mean = float("nan")
-        self.t0 = time.perf_counter()
+        self.start()
 
     @staticmethod
     def target(env_id: str) -> float:
         return TARGETS[env_id]
 
     def start(self) -> None:
-        self.t0 = time.perf_counter()
+        self.t0, self.c0 = time.perf_counter(), time.thread_time()
+
+    def _stop(self) -> None:
+        self.train_s += time.perf_counter() - self.t0
+        self.cpu_s += time.thread_time() - self.c0
+
+    def _judge(self) -> None:
+        self.eval_mean = float(evaluate(self.act, self.envs).mean())
+        self.solved = self.eval_mean >= self.goal
 
     def after_update(self, env_steps: int) -> bool:
         self.env_steps = env_steps
         if self.solved or not self.schedule.due(env_steps):
             return self.solved
-        self.train_s += time.perf_counter() - self.t0
-        self.eval_mean = float(evaluate(self.act, self.envs).mean())
-        self.solved = self.eval_mean >= TARGETS[self.env_id]
-        self.t0 = time.perf_counter()
+        self._stop()
+        self._judge()
+        self.start()
         return self.solved
 
     def result(self, system: str) -> Result:
         """At solving; else at the end of the budget (call once training stopped), after
         one final evaluation (which may still solve it), as the trainer does."""
         if not self.solved:
-            self.train_s += time.perf_counter() - self.t0
-            self.eval_mean = float(evaluate(self.act, self.envs).mean())
-            self.solved = self.eval_mean >= TARGETS[self.env_id]
-            self.t0 = time.perf_counter()
+            self._stop()
+            self._judge()
+            self.start()
         self.envs.close()
         return Result(system, self.env_id, self.seed, self.solved, self.train_s,
-                      self.env_steps, self.eval_mean)
+                      self.env_steps, self.eval_mean, self.cpu_s)
 
 
 def median(xs) -> float:

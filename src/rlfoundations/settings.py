@@ -231,6 +231,10 @@ class PPOSettings(ActorCriticSettings):
     """Clip V around V_old by this much in the value loss (None: no clipping)."""
     target_kl: Positive | None = None
     """Stop the epochs early when the approximate KL exceeds 1.5 x this (None: never)."""
+    fast_update: bool = True
+    """Take the gradient steps with the hand-written backward pass
+    (``rlfoundations.algos.ppo_fast``) where the networks allow it (a Gaussian MLP policy and
+    a separate critic of the same hidden sizes); False: always the autograd reference."""
 
     def cross_check(self) -> None:
         rollout = self.n_steps * self.num_envs

@@ -6,7 +6,9 @@ counters; everything else (seeding, envs, run directory, progress bar, evaluatio
 lives here, once.
 
 Timing: ``train_wall_s`` counts collection and updates only; evaluation, logging and
-file writes are excluded, so "time to solve" measures learning, not bookkeeping.
+file writes are excluded, so "time to solve" measures learning, not bookkeeping;
+``train_cpu_s`` is this thread's CPU time over the same spans (everything in training runs
+on this thread: the envs, one torch thread), the clock to compare on a busy machine.
 """
 
 from __future__ import annotations
@@ -92,6 +94,7 @@ class RunState:
     updates: int = 0
     env_steps: int = 0  # of the batches fully processed (logged)
     train_s: float = 0.0
+    train_cpu_s: float = 0.0  # this thread's CPU time over the same spans as train_s
     next_eval: int | None = None
     evaluated_at: int | None = None
     solved_at: tuple[int, float] | None = None
@@ -111,6 +114,10 @@ class Trainer:
         s = self.s = check(settings)
         algo = self.algo_name = s.algo
         torch.set_num_threads(s.torch_threads)
+        # Denormal floats (below 1.2e-38) as 0: in PPO on HalfCheetah-v5 (Adam's moments of
+        # tiny gradients) they made updates 15 to 25% slower; what they change is below the
+        # precision anything here is read at. Process-wide, like the thread count.
+        torch.set_flush_denormal(True)
         torch.manual_seed(s.seed)
         self.target = target_for(s.env, s.target)
         self.run_dir = self._prepare_run_dir(resume)
@@ -260,12 +267,13 @@ class Trainer:
                 self._checkpoint()  # the initial state: a good model to fall back to
             while not agent.finished():
                 self._at_boundary = False  # from here until the batch is logged
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 start = agent.env_steps
                 batch = agent.collect(self.collector)
                 # a batch of nothing but autoreset steps has nothing to learn from
                 metrics = agent.update(batch) if batch.num_steps else None
                 st.train_s += time.perf_counter() - t0
+                st.train_cpu_s += time.thread_time() - c0
                 for r, n, end in zip(batch.episode_returns, batch.episode_lengths,
                                      batch.episode_end_steps, strict=True):
                     st.returns.append(r)
@@ -335,6 +343,7 @@ class Trainer:
         summary: dict = {
             "algo": self.algo_name, "env": s.env, "seed": s.seed, "episodes": len(st.returns),
             "env_steps": st.env_steps, "train_wall_s": round(st.train_s, 4),
+            "train_cpu_s": round(st.train_cpu_s, 4),
             "solved": st.solved_at is not None,
             "solved_at_env_steps": None if st.solved_at is None else st.solved_at[0],
             "solved_at_train_wall_s": None if st.solved_at is None else round(st.solved_at[1], 4),

@@ -12,15 +12,21 @@ gradient-norm clipping, optional linear annealing of lr and eps, and an optional
 stop of the epochs once the approximate KL(pi_old || pi) exceeds 1.5 target_kl. The
 optional value clipping is Stable-Baselines3's: V is clipped to V_old +- clip_range_vf
 before the squared error (not the max of clipped and unclipped errors, as in baselines).
+
+Two paths take the same gradient steps: the autograd loop below (the reference) and, where
+the networks allow (``fast_update``; a Gaussian MLP policy with a separate critic of the
+same hidden sizes), ``rlfoundations.algos.ppo_fast``'s hand-written backward pass over both
+networks stacked, 2 to 3x cheaper a step on one CPU core.
 """
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch
 
 from rlfoundations.advantages import normalize
+from rlfoundations.algos import ppo_fast
 from rlfoundations.algos.base import OnPolicyAlgorithm, explained_variance, flat
 from rlfoundations.rollout import Batch
 from rlfoundations.settings import PPOSettings
@@ -49,17 +55,72 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
     metrics = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
                "grad_norm", "lr", "clip_range", "epochs_run", "explained_variance")
 
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.fast: ppo_fast.StackedActorCritic | None = None
+        """The stacked networks of the fast path (None: the autograd reference)."""
+        self.fast_refused = ppo_fast.unsupported(self.policy, self.value, self.s)
+        """Why the fast path does not apply (None: it does)."""
+        if self.s.fast_update and self.fast_refused is None:
+            assert isinstance(self.value, ppo_fast.ValueNetwork)
+            self.fast = ppo_fast.StackedActorCritic(self.policy,  # type: ignore[arg-type]
+                                                    self.value, self.policy.activation)
+        self._adam_loaded = False
+
     def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
         s = self.s
         assert self.value is not None
         advantages, returns, values = self.advantages(batch, s.gae_lambda)
         obs, actions, adv, ret, old_values = flat(batch, advantages, returns, values)
-        with torch.no_grad():
-            old_log_prob, _ = self.policy.log_prob_entropy(obs, actions)
         clip = s.clip_range * (budget_left if s.anneal_clip else 1.0)
         m = len(obs)
         names = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
-        sums = torch.zeros(len(names))
+        if self.fast is not None:
+            sums, norms, steps = self._fast_epochs(obs, actions, adv, ret, old_values, clip)
+        else:
+            sums, norms, steps = self._epochs(obs, actions, adv, ret, old_values, clip)
+        means = (sums / max(steps, 1)).tolist()
+        return dict(zip(names, means, strict=True)) | {
+            "grad_norm": norms / max(steps, 1), "clip_range": clip,
+            "explained_variance": explained_variance(values[batch.valid], returns[batch.valid]),
+            "epochs_run": steps / max(1, -(-m // s.batch_size))}
+
+    def _fast_epochs(self, obs: torch.Tensor, actions: torch.Tensor, adv: torch.Tensor,
+                     ret: torch.Tensor, old_values: torch.Tensor, clip: float
+                     ) -> tuple[torch.Tensor, float, int]:
+        """The epochs on the stacked networks; the modules get the new parameters back."""
+        assert self.fast is not None
+        fast = self.fast
+        fast.load()  # the modules own the parameters (a restored snapshot included)
+        if not self._adam_loaded:
+            fast.load_adam(self.optimizer)
+            self._adam_loaded = True
+        lr = self.optimizer.param_groups[0]["lr"]
+        try:
+            return ppo_fast.ppo_epochs(fast, obs, actions, adv, ret, old_values, self.s, clip,
+                                       lr, self.generator)
+        finally:
+            fast.store()
+
+    def state_for_checkpoint(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        if self.fast is not None and self._adam_loaded:
+            self.fast.store_adam(self.optimizer)  # the checkpoint is the same on either path
+        return super().state_for_checkpoint()
+
+    def load_checkpoint(self, tensors: dict[str, torch.Tensor], state: dict[str, Any]) -> None:
+        super().load_checkpoint(tensors, state)
+        self._adam_loaded = False  # the fast path reads Adam's state again at its next update
+
+    def _epochs(self, obs: torch.Tensor, actions: torch.Tensor, adv: torch.Tensor,
+                ret: torch.Tensor, old_values: torch.Tensor, clip: float
+                ) -> tuple[torch.Tensor, float, int]:
+        """The reference: autograd through the modules, ``torch.optim.Adam``; (sums of the
+        six losses and statistics, the sum of gradient norms, gradient steps)."""
+        s = self.s
+        with torch.no_grad():
+            old_log_prob, _ = self.policy.log_prob_entropy(obs, actions)
+        m = len(obs)
+        sums = torch.zeros(6)
         norms = 0.0
         steps = 0
         for _ in range(s.n_epochs):
@@ -90,8 +151,4 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
             else:
                 continue
             break  # the target KL was exceeded: no more epochs
-        means = (sums / max(steps, 1)).tolist()
-        return dict(zip(names, means, strict=True)) | {
-            "grad_norm": norms / max(steps, 1), "clip_range": clip,
-            "explained_variance": explained_variance(values[batch.valid], returns[batch.valid]),
-            "epochs_run": steps / max(1, -(-m // s.batch_size))}
+        return sums, norms, steps
