@@ -8,7 +8,7 @@ TORCH  := torch==2.13.0
 # Material for MkDocs prints a banner about MkDocs 2 on every build; keep the output quiet.
 export NO_MKDOCS_2_WARNING := 1
 
-.PHONY: demo test test-slow lint typecheck docs notebooks bench bench-rl clean
+.PHONY: demo test test-slow lint typecheck docs notebooks bench bench-rl bench-mujoco clean
 
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,13 @@ bench: $(VENV)/.installed-bench
 bench-rl: $(VENV)/.installed-bench
 	$(PY) benchmarks/reinforce_cartpole.py
 	$(PY) benchmarks/vs_sb3.py
+
+# PPO on MuJoCo against SB3 (docs/benchmarks.md): about 20 min, 10 min and 2 h of CPU.
+bench-mujoco: $(VENV)/.installed-bench
+	cd benchmarks && ../$(PY) mujoco.py throughput --out ../build/mujoco-throughput.json
+	cd benchmarks && ../$(PY) mujoco.py pendulums --out ../build/mujoco-pendulums.json
+	cd benchmarks && ../$(PY) mujoco.py robot --out ../build/mujoco-robot.json \
+		--runs ../build/mujoco-runs
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache build site

@@ -35,34 +35,25 @@ Every finished run is added to ``--out`` at once (rewritten atomically), and a r
 same ``--out`` skips the runs already there: a long benchmark can be stopped and resumed, or
 split across processes with one ``--out`` each and joined by ``table``.
 
-The file is run as a script from benchmarks/, whose folder Python puts first on sys.path;
-its name would then shadow the ``mujoco`` package that Gymnasium imports, so the folder is
-taken off sys.path before anything imports Gymnasium.
+Run as a script, this file's folder comes first on sys.path, where its name would shadow
+the ``mujoco`` package that Gymnasium imports: ``benchmarks/_path.py``, imported first,
+moves the folder to the end.
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
+import json
+import statistics
+import tempfile
+import time
 from pathlib import Path
 
+import _common
+import _path  # noqa: F401  (first: this file's name would shadow the mujoco package)
+import numpy as np
+
 HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]
-
-import argparse  # noqa: E402
-import importlib.util  # noqa: E402
-import json  # noqa: E402
-import statistics  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-_spec = importlib.util.spec_from_file_location("_common", HERE / "_common.py")
-assert _spec is not None and _spec.loader is not None
-_common = importlib.util.module_from_spec(_spec)
-sys.modules["_common"] = _common  # dataclasses look their module up there
-_spec.loader.exec_module(_common)
-
 PRESETS = HERE / "presets"
 EVAL_EPISODES = 10
 ZOO_SCORE = {"Hopper-v5": 2410.0, "HalfCheetah-v5": 5819.0, "Walker2d-v5": 3479.0,
@@ -117,13 +108,15 @@ def sb3_clocked(model, steps: int, callback=None) -> tuple[float, float]:
     return time.perf_counter() - t0, time.thread_time() - c0
 
 
-def sb3_fixed(env_id: str, seed: int, steps: int) -> dict:
-    """SB3 over a fixed budget, evaluated at the end only."""
+def sb3_fixed(env_id: str, seed: int, steps: int, eval_episodes: int = EVAL_EPISODES) -> dict:
+    """SB3 over a fixed budget, evaluated at the end only (NaN with no episodes)."""
     model, env = sb3_model(env_id, seed)
     wall, cpu = sb3_clocked(model, steps)
-    envs = _common.eval_envs(env_id, 10_000 + seed, EVAL_EPISODES)
-    mean = float(_common.evaluate(sb3_act(model, env), envs).mean())
-    envs.close()
+    mean = float("nan")
+    if eval_episodes:
+        envs = _common.eval_envs(env_id, 10_000 + seed, eval_episodes)
+        mean = float(_common.evaluate(sb3_act(model, env), envs).mean())
+        envs.close()
     env.close()
     return {"env_steps": int(model.num_timesteps), "train_s": wall, "train_cpu_s": cpu,
             "eval_mean": mean}

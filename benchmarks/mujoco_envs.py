@@ -34,6 +34,7 @@ import statistics
 import time
 from collections.abc import Callable
 
+import _path  # noqa: F401  (first: keeps benchmarks/mujoco.py from shadowing mujoco)
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode

@@ -17,7 +17,8 @@ random order each repeat, so the machine's noise falls on all of them alike):
    main 12ac803: fancy indexing per minibatch, autograd, clip_grad_norm_, fused Adam),
    broken into indexing, forward, backward, clipping, optimizer step and metrics;
 2. each candidate speed-up alone on top of the plain path, then combined (``FastPPO``), and
-   the hand-written backward over stacked networks and a flat buffer (``ManualPPO``);
+   the hand-written backward over stacked networks and a flat buffer (``ManualPPO``, now
+   an adapter over the shipped ``rlfoundations.algos.ppo_fast``);
 3. torch threads 1 vs 2; torch.compile (compile time and gain);
 4. Stable-Baselines3's own ``PPO.train()`` on the same shapes, time per gradient step;
 5. denormal floats counted in real HalfCheetah-v5 training;
@@ -27,8 +28,8 @@ random order each repeat, so the machine's noise falls on all of them alike):
 First, always, an equivalence check: every fast variant gives the plain path's loss and
 gradients (float tolerance) on the same minibatch, and the same parameters after an update;
 a mismatch stops the run. Times are this thread's CPU time unless ``--clock wall`` (see
-CLOCK below). The fast paths are prototypes kept here, not in src: the lead wires one into
-the trainer.
+CLOCK below). ``FastPPO``'s variants are prototypes kept here; the hand-written backward
+is the one the trainer runs (``fast_update``, on by default).
 """
 
 from __future__ import annotations
@@ -40,11 +41,14 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from types import SimpleNamespace
 
+import _path  # noqa: F401  (first: keeps benchmarks/mujoco.py from shadowing mujoco)
 import numpy as np
 import torch
 from torch import nn
 
+from rlfoundations.algos import ppo_fast
 from rlfoundations.nn import GaussianPolicy, ValueNetwork
 
 OBS_DIM, ACT_DIM, N_STEPS = 17, 6, 512
@@ -411,183 +415,48 @@ class FastPPO:
 
 
 class ManualPPO:
-    """The PPO update with a hand-written backward pass: no autograd, every tensor
-    preallocated, both networks in one flat parameter buffer (one norm, one scale, one fused
-    Adam kernel for all 142k parameters).
-
-    Layout: the policy mean and the value MLPs are stacked along a leading axis of 2 and
-    evaluated with one batched matmul per layer, k = 1..3 (h_0 = s for both networks):
-
-        h_k = relu(h_{k-1} W_k + b_k)   W_1 (2, obs, H), W_2 (2, H, H), out = h_2 W_3 + b_3
-
-    with W_3 (2, H, act): the value network's output layer is padded from 1 to ``act``
-    columns that are zero and get a zero gradient (its output column 0 is V), so Adam never
-    moves them and the gradient norm is unchanged: the same maths as the separate networks.
-
-    The loss is plain_update's; its gradient, by hand (B the minibatch size, A the
-    normalized advantages, r = exp(log pi - log pi_old), z = (a - mu) e^{-log sigma}):
-
-        dL/dlog pi_i   = -(1/B) A_i r_i [r_i A_i <= clip(r_i) A_i]      (the min's active branch)
-        dL/dmu_ij      = dL/dlog pi_i  z_ij e^{-log sigma_j}
-        dL/dlog sigma_j = sum_i dL/dlog pi_i (z_ij^2 - 1) - ent_coef
-        dL/dV_i        = (2 vf_coef / B) (V_i - R_i)
-
-    then the usual backward of the MLP layers (ReLU masks from the saved activations). Ties
-    of the min (r inside the clip range, where both branches are equal) give the full
-    gradient, as torch's split-in-half through both branches does.
-    """
+    """The shipped fast path (``rlfoundations.algos.ppo_fast``: the hand-written backward over
+    the stacked policy mean and critic, one flat buffer, Adam's fused kernel) behind this
+    benchmark's interface. It began here as a prototype; src holds the one copy now, so the
+    benchmark measures what the trainer runs. The equations are in ppo_fast's docstring."""
 
     def __init__(self, policy: GaussianPolicy, value: ValueNetwork, cfg: Zoo):
         self.cfg = cfg
-        pl = [m for m in policy.mean_net if isinstance(m, nn.Linear)]
-        vl = [m for m in value.net if isinstance(m, nn.Linear)]
-        if len(pl) != 3 or len(vl) != 3 or pl[0].out_features != vl[0].out_features:
-            raise ValueError("ManualPPO is written for two equal 2-hidden-layer MLPs")
-        obs_dim, h, act = policy.obs_dim, pl[0].out_features, policy.act_dim
-        self.shapes = {"w1": (2, obs_dim, h), "b1": (2, 1, h), "w2": (2, h, h), "b2": (2, 1, h),
-                       "w3": (2, h, act), "b3": (2, 1, act), "log_std": (act,)}
-        n = sum(math.prod(sh) for sh in self.shapes.values())
-        self.flat = nn.Parameter(torch.zeros(n))
-        self.flat.grad = torch.zeros(n)
-        self.p, self.g = self._views(self.flat.data), self._views(self.flat.grad)
-        with torch.no_grad():
-            for k, (lp, lv) in enumerate(zip(pl, vl, strict=True), start=1):
-                self.p[f"w{k}"][0].copy_(lp.weight.T)
-                self.p[f"b{k}"][0, 0].copy_(lp.bias)
-                self.p[f"w{k}"][1, :, :lv.out_features].copy_(lv.weight.T)
-                self.p[f"b{k}"][1, 0, :lv.out_features].copy_(lv.bias)
-            self.p["log_std"].copy_(policy.log_std)
-        # Adam's state for the one flat tensor, stepped by torch._fused_adam_ directly: the
-        # same kernel torch.optim.Adam(fused=True) calls, without its Python bookkeeping,
-        # which the profiler put at about 2x the kernel's own time (0.32 of 0.47 ms a step,
-        # on a busy machine)
-        self.exp_avg, self.exp_avg_sq = torch.zeros(n), torch.zeros(n)
-        self.step_count = torch.zeros(())  # float32, as torch.optim.Adam keeps it on the CPU
-        self.params = [self.flat]
-        self.act = act
-
-    def _views(self, buf: torch.Tensor) -> dict[str, torch.Tensor]:
-        out, i = {}, 0
-        for k, sh in self.shapes.items():
-            size = math.prod(sh)
-            out[k] = buf[i:i + size].view(sh)
-            i += size
-        return out
+        self.net = ppo_fast.StackedActorCritic(policy, value, "relu")
+        self.net.load()
+        self.p, self.g = self.net.p, self.net.g
+        self.params = [self.net.flat]
+        self.settings = SimpleNamespace(
+            n_epochs=cfg.n_epochs, batch_size=cfg.batch_size, normalize_advantage=True,
+            max_grad_norm=cfg.max_grad_norm, clip_range_vf=None, vf_coef=cfg.vf_coef,
+            ent_coef=cfg.ent_coef, target_kl=None)
 
     def separate(self, which: str = "p") -> list[torch.Tensor]:
         """Parameters ("p") or gradients ("g") in [*policy.parameters(),
-        *value.parameters()] order and shapes (log_std first, as GaussianPolicy lists it)."""
+        *value.parameters()] order and shapes."""
         d = self.p if which == "p" else self.g
-        pol, val = [d["log_std"]], []
-        for k in (1, 2, 3):
-            pol += [d[f"w{k}"][0].T, d[f"b{k}"][0, 0]]
-        for k in (1, 2):
-            val += [d[f"w{k}"][1].T, d[f"b{k}"][1, 0]]
-        val += [d["w3"][1, :, :1].T, d["b3"][1, 0, :1]]
-        return [*pol, *val]
+        return [place(d) for _, place in self.net.places]
 
     def policy_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
         return [(self.p[f"w{k}"][0], self.p[f"b{k}"][0, 0]) for k in (1, 2, 3)]
 
-    def forward(self, obs: torch.Tensor):
-        p = self.p
-        x = obs.unsqueeze(0).expand(2, *obs.shape)
-        h1 = torch.baddbmm(p["b1"], x, p["w1"]).relu_()
-        h2 = torch.baddbmm(p["b2"], h1, p["w2"]).relu_()
-        out = torch.baddbmm(p["b3"], h2, p["w3"])
-        return x, h1, h2, out
-
-    @torch.no_grad()
     def values(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.forward(obs)[3][1, :, 0]
+        return self.net.values(obs)
 
-    @torch.no_grad()
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        mean = self.forward(obs)[3][0]
-        log_std = self.p["log_std"]
-        z = (actions - mean) * torch.exp(-log_std)
-        return -0.5 * (z * z).sum(1) - (log_std.sum() + 0.5 * self.act * LOG_2PI)
+        return self.net.log_prob(obs, actions)
 
-    @torch.no_grad()
     def loss_and_grad(self, o, a, olp, adv, ret):
-        """The loss pieces, with the gradient written into ``self.flat.grad``."""
-        cfg, p, g = self.cfg, self.p, self.g
-        b = o.shape[0]
-        x, h1, h2, out = self.forward(o)
-        mean, v = out[0], out[1, :, 0]
-        log_std = p["log_std"]
-        inv_std = torch.exp(-log_std)
-        z = (a - mean) * inv_std
-        log_ratio = -0.5 * (z * z).sum(1) - (log_std.sum() + 0.5 * self.act * LOG_2PI) - olp
-        ratio = torch.exp(log_ratio)
-        mb_adv = normalize(adv)
-        surr1 = ratio * mb_adv
-        surr2 = torch.clamp(ratio, 1.0 - cfg.clip_range, 1.0 + cfg.clip_range) * mb_adv
-        pg_loss = -torch.minimum(surr1, surr2).mean()
-        dv = v - ret
-        value_loss = (dv * dv).mean()
-        entropy = (log_std + 0.5 * (1.0 + LOG_2PI)).sum()
-        loss = pg_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
-        # backward
-        dlogp = torch.where(surr1 <= surr2, surr1, 0.0).mul_(-1.0 / b)  # -(1/B) A r [active]
-        dout = torch.zeros_like(out)
-        torch.mul(z, (dlogp[:, None] * inv_std), out=dout[0])
-        dout[1, :, 0] = dv * (2.0 * cfg.vf_coef / b)
-        torch.sub(dlogp @ (z * z), dlogp.sum() + cfg.ent_coef, out=g["log_std"])
-        torch.bmm(h2.transpose(1, 2), dout, out=g["w3"])
-        torch.sum(dout, 1, keepdim=True, out=g["b3"])
-        dh2 = torch.ops.aten.threshold_backward(torch.bmm(dout, p["w3"].transpose(1, 2)), h2, 0)
-        torch.bmm(h1.transpose(1, 2), dh2, out=g["w2"])
-        torch.sum(dh2, 1, keepdim=True, out=g["b2"])
-        dh1 = torch.ops.aten.threshold_backward(torch.bmm(dh2, p["w2"].transpose(1, 2)), h1, 0)
-        torch.bmm(x.transpose(1, 2), dh1, out=g["w1"])
-        torch.sum(dh1, 1, keepdim=True, out=g["b1"])
-        # the value head's padded columns: dout[1, :, 1:] = 0, so their gradient is exactly 0
-        return loss, pg_loss, value_loss, entropy, log_ratio, ratio
-
-    @torch.no_grad()
-    def adam_step(self) -> None:
-        """Adam (Kingma and Ba 2015), beta = (0.9, 0.999), eps 1e-8, on the flat buffer:
-
-            m <- b1 m + (1 - b1) g,   v <- b2 v + (1 - b2) g^2,   k <- k + 1
-            theta <- theta - lr (m / (1 - b1^k)) / (sqrt(v / (1 - b2^k)) + eps)
-        """
-        self.step_count += 1
-        torch._fused_adam_([self.flat.data], [self.flat.grad], [self.exp_avg],
-                           [self.exp_avg_sq], [], [self.step_count], lr=self.cfg.lr,
-                           beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, amsgrad=False,
-                           maximize=False)
+        cfg = self.cfg
+        return self.net.loss_and_grad(o, a, olp, normalize(adv), ret, ret, cfg.clip_range,
+                                      None, cfg.vf_coef, cfg.ent_coef)
 
     def update(self, data, gen: torch.Generator) -> dict[str, float]:
-        cfg = self.cfg
         obs, actions, advantages, returns = data
-        old_log_prob = self.log_prob(obs, actions)
-        m = len(obs)
-        table = torch.cat([obs, actions, old_log_prob[:, None], advantages[:, None],
-                           returns[:, None]], 1)
-        d_o, d_a = obs.shape[1], actions.shape[1]
-        sums = torch.zeros(6)
-        norms = torch.zeros(())
-        grad = self.flat.grad
-        for _ in range(cfg.n_epochs):
-            shuffled = table[torch.randperm(m, generator=gen)]
-            for start in range(0, m, cfg.batch_size):
-                rows = shuffled[start:start + cfg.batch_size]
-                loss, pg_loss, value_loss, entropy, log_ratio, ratio = self.loss_and_grad(
-                    rows[:, :d_o], rows[:, d_o:d_o + d_a], rows[:, -3], rows[:, -2], rows[:, -1])
-                with torch.no_grad():
-                    # torch.nn.utils.clip_grad_norm_'s maths on the one flat gradient
-                    norm = torch.linalg.vector_norm(grad)
-                    grad.mul_(torch.clamp(cfg.max_grad_norm / (norm + 1e-6), max=1.0))
-                self.adam_step()
-                with torch.no_grad():
-                    approx_kl = ((ratio - 1.0) - log_ratio).mean()
-                    clip_fraction = ((ratio - 1.0).abs() > cfg.clip_range).float().mean()
-                    sums += torch.stack([loss, pg_loss, value_loss, entropy, approx_kl,
-                                         clip_fraction])
-                    norms += norm
-        steps = cfg.n_epochs * -(-m // cfg.batch_size)
-        return {"loss": float(sums[0]) / steps, "grad_norm": float(norms) / steps}
+        sums, norms, steps = ppo_fast.ppo_epochs(
+            self.net, obs, actions, advantages, returns, returns, self.settings,
+            self.cfg.clip_range, self.cfg.lr, gen)
+        return {"loss": float(sums[0]) / steps, "grad_norm": norms / steps}
 
 
 # --------------------------------------------------------------------------- equivalence
@@ -666,12 +535,16 @@ def check_equivalence(opts_list: dict[str, Options], cfg: Zoo = HALFCHEETAH) -> 
 
 def _verdict(name, loss, ref_loss, grads, ref_grads, after, ref_after) -> str:
     """One line; SystemExit on a mismatch. Tolerances: float32 rounding of the same sums in
-    another order (grads 1e-4 relative to each tensor's largest entry; params 1e-5 absolute
-    after 160 Adam steps of lr 2e-5, i.e. 3e-3 of the distance moved at most)."""
+    another order (grads 1e-4 relative to each tensor's largest entry; params 1e-4 absolute
+    after 160 Adam steps of lr 2e-5, which move a parameter by up to 3e-3). The parameter
+    bound was 1e-5 on the AVX-512 machine this was written on; on an AMD EPYC without it
+    (2026-12-17) every stacked-network variant, the autograd one included, ends 4e-5 from
+    the plain path in the value network after 20 epochs (3e-8 after 5): rounding in the
+    other matmul kernel, amplified over the steps by the ReLU units that flip near 0."""
     gerr = max(float((g - r).abs().max() / (r.abs().max() + 1e-12))
                for g, r in zip(grads, ref_grads, strict=True))
     perr = max(float((a - r).abs().max()) for a, r in zip(after, ref_after, strict=True))
-    ok = abs(loss - ref_loss) <= 1e-5 * max(1.0, abs(ref_loss)) and gerr < 1e-4 and perr < 1e-5
+    ok = abs(loss - ref_loss) <= 1e-5 * max(1.0, abs(ref_loss)) and gerr < 1e-4 and perr < 1e-4
     line = (f"{name:28s} loss {loss:+.7f} (plain {ref_loss:+.7f})  max rel grad err "
             f"{gerr:.1e}  max |param diff| after an update {perr:.1e}  "
             f"{'OK' if ok else 'MISMATCH'}")
@@ -818,6 +691,20 @@ def sb3_train(cfg: Zoo) -> Callable[[], None] | None:
 
 
 # --------------------------------------------------------------------------- denormals
+
+
+def mujoco_bench():
+    """benchmarks/mujoco.py as a module (by path: under its own name it would shadow the
+    ``mujoco`` package)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("mujoco_bench",
+                                                  Path(__file__).parent / "mujoco.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def count_tiny(tensors) -> tuple[int, int]:
@@ -1087,11 +974,8 @@ def main(argv: list[str] | None = None) -> None:
                     res.setdefault(name, []).append(mini_train(zoo, args.train_updates, opts))
                 torch.set_flush_denormal(False)
                 if not args.no_sb3:
-                    try:
-                        from mujoco_ppo import run_sb3  # benchmarks/ is on sys.path
-                    except ImportError:
-                        continue
-                    r = run_sb3(zoo.env_id, 0, args.train_updates * N_STEPS, 0)
+                    r = mujoco_bench().sb3_fixed(zoo.env_id, 0, args.train_updates * N_STEPS,
+                                                 eval_episodes=0)
                     total = r["train_cpu_s"] if args.clock == "cpu" else r["train_s"]
                     res.setdefault("SB3 learn() + VecNormalize", []).append(
                         {"collect_s": float("nan"), "update_s": float("nan"),

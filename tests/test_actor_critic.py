@@ -126,7 +126,7 @@ def test_same_seed_same_result(algo):
     runs = [train(algo, env="CartPole-v1", seed=s, total_timesteps=3000, eval_episodes=3,
                   save=False, quiet=True) for s in (4, 4, 5)]
     for r in runs:
-        r.pop("train_wall_s")
+        r.pop("train_wall_s"), r.pop("train_cpu_s")
     assert runs[0] == runs[1] and runs[0] != runs[2]
 
 

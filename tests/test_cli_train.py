@@ -14,8 +14,8 @@ from rlfoundations.cli import main
 from rlfoundations.evaluate import load_policy
 from rlfoundations.runs import read_json, read_progress
 
-SUMMARY_KEYS = {"algo", "env", "seed", "episodes", "env_steps", "train_wall_s", "solved",
-                "solved_at_env_steps", "solved_at_train_wall_s", "final_eval_mean",
+SUMMARY_KEYS = {"algo", "env", "seed", "episodes", "env_steps", "train_wall_s", "train_cpu_s",
+                "solved", "solved_at_env_steps", "solved_at_train_wall_s", "final_eval_mean",
                 "final_eval_std"}
 
 

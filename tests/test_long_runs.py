@@ -55,7 +55,7 @@ def test_lessons_reinforce_resumed_after_a_crash_is_the_uninterrupted_run(tmp_pa
     assert read_json(cut / "summary.json")["error"].startswith("Crash")  # what was done is kept
     resumed = resume(cut, quiet=True)
     for summary in (full, resumed):
-        for key in ("train_wall_s", "solved_at_train_wall_s", "run_dir"):
+        for key in ("train_wall_s", "train_cpu_s", "solved_at_train_wall_s", "run_dir"):
             summary.pop(key)
     assert resumed == full
     assert (_without_time(read_progress(cut)) == _without_time(read_progress(tmp_path / "full")))

@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 
 from rlfoundations import train
+from rlfoundations.algos import ppo_fast
+from rlfoundations.algos.ppo import PPO
 from rlfoundations.cli import main
+from rlfoundations.envs import make_env
 from rlfoundations.evaluate import Evaluator, load_policy, record_gif
 from rlfoundations.runs import read_progress
 from rlfoundations.trainer import resume, settings_for
@@ -80,4 +83,18 @@ def test_lessons_gaussian_reinforce_solves_inverted_pendulum_from_its_preset():
     maximum is 1000). Seed 0 solves at 11.6k env steps; the budget is its 6000 episodes."""
     r = train("reinforce", env="InvertedPendulum-v5", seed=0, stop_when_solved=True,
               save=False, quiet=True)
+    assert r["solved"] and r["final_eval_mean"] >= 950, r
+
+
+def test_ppo_solves_inverted_pendulum_with_no_flags_on_the_fast_path():
+    """The built-in preset (4 envs x 64 steps, minibatch 64, 64-64 tanh, normalized
+    observations and rewards) reaches a 10-episode evaluation of 950 within 12k env steps
+    on seed 0 (it solves at about 4k; benchmarks/mujoco.py times it), on the fast path."""
+    s = settings_for("ppo", env="InvertedPendulum-v5")
+    envs = make_env(s.env, s.num_envs)
+    agent = PPO(s, envs.single_observation_space, envs.single_action_space,
+                np.random.default_rng(0))
+    assert isinstance(agent.fast, ppo_fast.StackedActorCritic)
+    r = train("ppo", env="InvertedPendulum-v5", seed=0, stop_when_solved=True, save=False,
+              quiet=True, total_timesteps=12_000)
     assert r["solved"] and r["final_eval_mean"] >= 950, r

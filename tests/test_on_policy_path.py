@@ -32,12 +32,25 @@ from rlfoundations.settings import PPOSettings
 from rlfoundations.trainer import Trainer, settings_for
 
 
+# The lesson's REINFORCE, seeds 0-4: env steps at solving, measured before the one-path
+# change, per torch CPU capability. The float rounding of torch's CPU kernels differs
+# between their AVX-512 and AVX2 builds, and a run is a chaotic function of it, so one
+# machine kind cannot pin the other's runs; each is pinned exactly on its own kind.
+LESSON_SOLVES_AT = {"AVX512": [16441, 16556, 20835, 16445, 29106],  # Intel Xeon, 2026-12-14
+                    "AVX2": [36884, 16675, 20835, 20553, 20497]}   # AMD EPYC, 2026-12-17
+
+
 def test_lessons_reinforce_solves_at_the_same_env_steps_as_before_the_refactor():
     """The lesson's settings (1 env, 1 episode per update), default evaluation every 4096
-    steps: seeds 0-4 solve at exactly these env steps (measured before the one-path change)."""
+    steps: seeds 0-4 solve at exactly the pinned env steps of this CPU kind (any other
+    kind: all five solve within the lesson's budget)."""
     steps = [train("reinforce", seed=seed, stop_when_solved=True, save=False,
                    quiet=True)["solved_at_env_steps"] for seed in range(5)]
-    assert steps == [16441, 16556, 20835, 16445, 29106]
+    pinned = LESSON_SOLVES_AT.get(torch.backends.cpu.get_cpu_capability())
+    if pinned is not None:
+        assert steps == pinned
+    else:
+        assert all(s is not None for s in steps), steps
 
 
 def test_every_algorithm_satisfies_the_protocol_and_declares_its_budget():

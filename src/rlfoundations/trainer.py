@@ -114,10 +114,6 @@ class Trainer:
         s = self.s = check(settings)
         algo = self.algo_name = s.algo
         torch.set_num_threads(s.torch_threads)
-        # Denormal floats (below 1.2e-38) as 0: in PPO on HalfCheetah-v5 (Adam's moments of
-        # tiny gradients) they made updates 15 to 25% slower; what they change is below the
-        # precision anything here is read at. Process-wide, like the thread count.
-        torch.set_flush_denormal(True)
         torch.manual_seed(s.seed)
         self.target = target_for(s.env, s.target)
         self.run_dir = self._prepare_run_dir(resume)

@@ -96,10 +96,16 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
             fast.load_adam(self.optimizer)
             self._adam_loaded = True
         lr = self.optimizer.param_groups[0]["lr"]
+        # Denormal floats (below 1.2e-38) as 0 during the update: on HalfCheetah-v5 (Adam's
+        # moments of tiny gradients) they made it 15 to 25% slower. Only here: flushing
+        # everywhere changed the rounding, and so the pinned results, of the lesson's
+        # REINFORCE. torch has no getter for the flag, so it is set back to off (the default).
+        torch.set_flush_denormal(True)
         try:
             return ppo_fast.ppo_epochs(fast, obs, actions, adv, ret, old_values, self.s, clip,
                                        lr, self.generator)
         finally:
+            torch.set_flush_denormal(False)
             fast.store()
 
     def state_for_checkpoint(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

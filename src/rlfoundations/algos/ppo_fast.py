@@ -140,6 +140,7 @@ class StackedActorCritic:
         self.exp_avg, self.exp_avg_sq = torch.zeros(n), torch.zeros(n)
         self.step_count = torch.zeros(())  # float32, as torch.optim.Adam keeps it on the CPU
         self.p, self.g = self.views(self.flat), self.views(self.grad)
+        self._dout: dict[int, torch.Tensor] = {}
         # each module parameter and where it sits in the stacked layout
         self.places: list[tuple[nn.Parameter, View]] = [(policy.log_std, lambda d: d["log_std"])]
         for i, layers in ((0, pl), (1, vl)):  # 0 the policy mean, 1 the critic
@@ -213,12 +214,14 @@ class StackedActorCritic:
         return self.forward(obs)[-1][1, :, 0]
 
     def _log_prob(self, mean: torch.Tensor, actions: torch.Tensor
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(log pi(a|s), z, z^2, e^{-log sigma})."""
         log_std = self.p["log_std"]
         inv_std = torch.exp(-log_std)
         z = (actions - mean) * inv_std
-        log_prob = -0.5 * (z * z).sum(1) - (log_std.sum() + 0.5 * self.act_dim * LOG_2PI)
-        return log_prob, z, inv_std
+        zz = z * z
+        log_prob = -0.5 * zz.sum(1) - (log_std.sum() + 0.5 * self.act_dim * LOG_2PI)
+        return log_prob, z, zz, inv_std
 
     def loss_and_grad(self, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
                       advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
@@ -231,7 +234,7 @@ class StackedActorCritic:
         hs = self.forward(obs)
         out = hs[-1]
         mean, v = out[0], out[1, :, 0]
-        log_prob, z, inv_std = self._log_prob(mean, actions)
+        log_prob, z, zz, inv_std = self._log_prob(mean, actions)
         log_ratio = log_prob - old_log_prob
         ratio = torch.exp(log_ratio)
         surr1 = ratio * advantages
@@ -251,11 +254,13 @@ class StackedActorCritic:
         # the backward pass
         g = self.g
         dlogp = torch.where(surr1 <= surr2, surr1, 0.0).mul_(-1.0 / b)
-        dout = torch.zeros_like(out)
+        dout = self._dout.get(b)
+        if dout is None:  # per minibatch size; only dout[0] and dout[1, :, 0] are written,
+            dout = self._dout[b] = torch.zeros_like(out)  # the padding stays 0
         torch.mul(z, dlogp[:, None] * inv_std, out=dout[0])
         dvalue = dv * (2.0 * vf_coef / b)
         dout[1, :, 0] = dvalue if dv_mask is None else dvalue * dv_mask
-        torch.sub(dlogp @ (z * z), dlogp.sum() + ent_coef, out=g["log_std"])
+        torch.sub(dlogp @ zz, dlogp.sum() + ent_coef, out=g["log_std"])
         dh = dout
         for k in range(self.depth, 0, -1):
             h_in = hs[k - 1]
