@@ -22,10 +22,10 @@ pytest.importorskip("mujoco")
 def test_hopper_trains_from_its_preset_and_the_normalizer_travels_with_the_model(tmp_path):
     run = tmp_path / "hopper"
     s = settings_for("ppo", env="Hopper-v5")
-    assert (s.normalize_obs, s.normalize_reward, s.hidden, s.log_std_init) == (
-        True, True, (256, 256), -2.0)
-    summary = train("ppo", env="Hopper-v5", total_timesteps=1024, run_dir=str(run),
-                    quiet=True, eval_episodes=2)
+    assert (s.normalize_obs, s.normalize_reward, s.hidden, s.n_steps) == (
+        True, True, (64, 64), 2048)
+    summary = train("ppo", env="Hopper-v5", total_timesteps=1024, n_steps=512,
+                    run_dir=str(run), quiet=True, eval_episodes=2)
     assert summary["env_steps"] >= 1024
     policy, _ = load_policy(run)
     norm = policy.obs_normalizer

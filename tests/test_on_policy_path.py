@@ -31,7 +31,6 @@ from rlfoundations.rollout import Batch, Collector
 from rlfoundations.settings import PPOSettings
 from rlfoundations.trainer import Trainer, settings_for
 
-
 # The lesson's REINFORCE, seeds 0-4: env steps at solving, measured before the one-path
 # change, per torch CPU capability. The float rounding of torch's CPU kernels differs
 # between their AVX-512 and AVX2 builds, and a run is a chaotic function of it, so one

@@ -122,7 +122,8 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
                 ) -> tuple[torch.Tensor, float, int]:
         """The reference: autograd through the modules, ``torch.optim.Adam``; (sums of the
         six losses and statistics, the sum of gradient norms, gradient steps)."""
-        s = self.s
+        s, value = self.s, self.value
+        assert value is not None
         with torch.no_grad():
             old_log_prob, _ = self.policy.log_prob_entropy(obs, actions)
         m = len(obs)
@@ -141,7 +142,7 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
                 if s.normalize_advantage:
                     mb_advantages = normalize(mb_advantages)
                 pg_loss = clipped_surrogate(ratio, mb_advantages, clip)
-                value_loss = clipped_value_loss(self.value(o), old_values[idx], ret[idx],
+                value_loss = clipped_value_loss(value(o), old_values[idx], ret[idx],
                                                 s.clip_range_vf)
                 entropy = entropy.mean()
                 loss = self.loss(pg_loss, value_loss, entropy)

@@ -122,6 +122,16 @@ def adam_step_reference(param: torch.Tensor, grad: torch.Tensor, exp_avg: torch.
     param.addcdiv_(exp_avg, denom, value=-lr / (1.0 - b1 ** k))
 
 
+def _slot(key: str, net: int = 0, cols: int = 0) -> View:
+    """Where a module parameter sits in the stacked views: log_std itself, a weight as
+    ``w[net, :, :cols].T`` (the module's (out, in) layout), a bias as ``b[net, 0, :cols]``."""
+    if key == "log_std":
+        return lambda d: d[key]
+    if key.startswith("w"):
+        return lambda d: d[key][net, :, :cols].T
+    return lambda d: d[key][net, 0, :cols]
+
+
 class StackedActorCritic:
     """The policy mean and the critic as one stacked network over a flat buffer; the PPO
     loss's gradient by hand (see the module docstring)."""
@@ -142,12 +152,12 @@ class StackedActorCritic:
         self.p, self.g = self.views(self.flat), self.views(self.grad)
         self._dout: dict[int, torch.Tensor] = {}
         # each module parameter and where it sits in the stacked layout
-        self.places: list[tuple[nn.Parameter, View]] = [(policy.log_std, lambda d: d["log_std"])]
+        self.places: list[tuple[torch.Tensor, View]] = [(policy.log_std, _slot("log_std"))]
         for i, layers in ((0, pl), (1, vl)):  # 0 the policy mean, 1 the critic
             for k, lin in enumerate(layers, start=1):
                 cols = lin.out_features  # 1 for the critic's output layer
-                self.places.append((lin.weight, lambda d, k=k, i=i, c=cols: d[f"w{k}"][i, :, :c].T))
-                self.places.append((lin.bias, lambda d, k=k, i=i, c=cols: d[f"b{k}"][i, 0, :c]))
+                self.places.append((lin.weight, _slot(f"w{k}", i, cols)))
+                self.places.append((lin.bias, _slot(f"b{k}", i, cols)))
 
     def views(self, buf: torch.Tensor) -> dict[str, torch.Tensor]:
         out, i = {}, 0
