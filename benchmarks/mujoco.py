@@ -307,10 +307,12 @@ def print_tables(results: list[dict]) -> None:
                 rs = [r for r in rob if r["env"] == env_id and r["system"] == system]
                 if rs:
                     times = [r.get("solved_at_s") or float("inf") for r in rs]
+                    reached = sum(t < float("inf") for t in times)
+                    median_t = statistics.median(times)
+                    shown = "not reached" if median_t == float("inf") else f"{median_t:.0f} s"
                     print(f"\n{env_id} {system}: median eval at end "
-                          f"{med(r['eval_mean'] for r in rs):.0f} over {len(rs)} seeds; "
-                          f"median time to the Zoo score "
-                          f"{statistics.median(times):.0f} s")
+                          f"{med(r['eval_mean'] for r in rs):.0f} over {len(rs)} seeds; the "
+                          f"Zoo score reached on {reached} of {len(rs)}, median time {shown}")
     pen = [r for r in ok if r["section"] == "pendulums"]
     if pen:
         print("\n### Pendulums: time to solve (evaluation excluded)\n")

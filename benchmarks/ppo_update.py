@@ -429,7 +429,7 @@ class ManualPPO:
         self.settings = SimpleNamespace(
             n_epochs=cfg.n_epochs, batch_size=cfg.batch_size, normalize_advantage=True,
             max_grad_norm=cfg.max_grad_norm, clip_range_vf=None, vf_coef=cfg.vf_coef,
-            ent_coef=cfg.ent_coef, target_kl=None)
+            ent_coef=cfg.ent_coef, target_kl=None, adam_eps=1e-8)
 
     def separate(self, which: str = "p") -> list[torch.Tensor]:
         """Parameters ("p") or gradients ("g") in [*policy.parameters(),

@@ -73,6 +73,8 @@ class TrainSettings:
     """Adam learning rate (> 0)."""
     anneal_lr: bool = False
     """Decay the learning rates linearly to 0 over the budget."""
+    adam_eps: Positive = 1e-8
+    """Adam's epsilon (torch's default; Stable-Baselines3 and CleanRL use 1e-5 for PPO)."""
     max_grad_norm: Positive | None = None
     """Clip the gradient's global norm to this (None: no clipping)."""
     policy: Literal["auto", "categorical", "gaussian"] = "auto"

@@ -78,12 +78,12 @@ class Algorithm(Protocol):
         ...
 
 
-def adam(groups: list[dict[str, Any]]) -> torch.optim.Adam:
+def adam(groups: list[dict[str, Any]], eps: float = 1e-8) -> torch.optim.Adam:
     """Adam, fused where this torch build offers it on the CPU (about 3x cheaper a step)."""
     try:
-        return torch.optim.Adam(groups, fused=True)
+        return torch.optim.Adam(groups, eps=eps, fused=True)
     except (RuntimeError, TypeError):  # pragma: no cover - older torch builds
-        return torch.optim.Adam(groups, foreach=True)
+        return torch.optim.Adam(groups, eps=eps, foreach=True)
 
 
 def grad_norm(params: list[nn.Parameter], max_norm: float | None) -> float:
@@ -143,7 +143,7 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         if value_params:
             vf_lr = s.lr if s.vf_lr is None else s.vf_lr
             groups.append({"params": value_params, "lr": vf_lr, "initial_lr": vf_lr})
-        self.optimizer = adam(groups)
+        self.optimizer = adam(groups, s.adam_eps)
         self.actor = make_actor(self.policy, rng, action_space)
         self.obs_normalizer = self.reward_scaler = None
         if s.normalize_obs:  # the policy carries it: evaluation and saved runs use it too

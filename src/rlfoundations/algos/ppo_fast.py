@@ -336,7 +336,8 @@ def ppo_epochs(net: StackedActorCritic, obs: torch.Tensor, actions: torch.Tensor
             norm = torch.linalg.vector_norm(grad)
             if max_norm is not None:  # torch.nn.utils.clip_grad_norm_'s rule
                 grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
-            adam_step(net.flat, grad, net.exp_avg, net.exp_avg_sq, net.step_count, lr)
+            adam_step(net.flat, grad, net.exp_avg, net.exp_avg_sq, net.step_count, lr,
+                      eps=s.adam_eps)
             r1 = ratio - 1.0
             approx_kl = (r1 - log_ratio).mean()
             clip_fraction = (r1.abs() > clip).float().mean()
