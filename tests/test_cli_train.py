@@ -125,7 +125,9 @@ def test_sigint_leaves_complete_files(tmp_path):
             time.sleep(0.2)
         assert rows() >= 1, "no progress written within 60 s"
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
+        # generous: the run still saves and plots, and on a fresh machine the first
+        # matplotlib import builds its font cache (over 60 s once, on a loaded machine)
+        out, err = proc.communicate(timeout=180)
     finally:  # never leave a 100000-episode run behind, whatever failed above
         proc.kill()
     assert proc.returncode == 130, err.decode()
