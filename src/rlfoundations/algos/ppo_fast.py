@@ -29,10 +29,12 @@ compares the two on losses, gradients and parameters), arranged for the CPU:
   min are equal and either gives the gradient above, as autograd's split between them does.
 
 Why by hand: at the RL Zoo's MuJoCo settings (minibatch 64, two 256-256 MLPs) an eager
-autograd step costs 3 to 4.5 ms on one core, of which 0.36 ms is arithmetic; the rest is
-per-op dispatch, the graph and the optimizer's bookkeeping (measured in
-benchmarks/ppo_update.py). This path takes about 1.5 ms. No library provides a fused PPO
-step for the CPU (torch.compile measured slower here).
+autograd step cost 3 to 4.5 ms on one core of an AVX-512 Xeon, of which 0.36 ms is
+arithmetic; the rest is per-op dispatch, the graph and the optimizer's bookkeeping
+(benchmarks/ppo_update.py). This path took 1.5 ms there; on an AVX2 AMD EPYC, whose matmuls
+run at half the speed, 1.3 to 2.4 ms against Stable-Baselines3's 5 to 6 ms
+(docs/benchmarks.md). No library provides a fused PPO step for the CPU (torch.compile
+measured slower here).
 
 The module networks stay the owners of the parameters: ``load`` copies them in at the start
 of an update and ``store`` copies them back at its end (142k floats, microseconds), and
