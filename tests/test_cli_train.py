@@ -111,9 +111,12 @@ def test_sigint_leaves_complete_files(tmp_path):
     run = tmp_path / "interrupted"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rlfoundations", "train", "reinforce", "--episodes", "100000",
-         "--run-dir", str(run), "--quiet", "--eval-every", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+        [sys.executable, "-X", "faulthandler", "-m", "rlfoundations", "train", "reinforce",
+         "--episodes", "100000", "--run-dir", str(run), "--quiet", "--eval-every", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+        # Ctrl-C as a terminal delivers it, whatever this process inherited: a child
+        # started with SIGINT ignored keeps ignoring it, and the run would never stop
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
 
     def rows() -> int:  # data rows of progress.csv (the initial checkpoint writes a header)
@@ -125,9 +128,12 @@ def test_sigint_leaves_complete_files(tmp_path):
             time.sleep(0.2)
         assert rows() >= 1, "no progress written within 60 s"
         proc.send_signal(signal.SIGINT)
-        # generous: the run still saves and plots, and on a fresh machine the first
-        # matplotlib import builds its font cache (over 60 s once, on a loaded machine)
-        out, err = proc.communicate(timeout=180)
+        try:  # generous: the run still saves and plots
+            out, err = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)  # faulthandler prints where it is stuck
+            _, err = proc.communicate(timeout=30)
+            pytest.fail("no exit 120 s after SIGINT; its stacks:\n" + err.decode()[-4000:])
     finally:  # never leave a 100000-episode run behind, whatever failed above
         proc.kill()
     assert proc.returncode == 130, err.decode()
