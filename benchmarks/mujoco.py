@@ -47,14 +47,14 @@ import json
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import _common
-import _path  # noqa: F401  (first: this file's name would shadow the mujoco package)
+import _path  # before anything imports mujoco: this file's name would shadow it
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-PRESETS = HERE / "presets"
+PRESETS = _path.HERE / "presets"
 EVAL_EPISODES = 10
 ZOO_SCORE = {"Hopper-v5": 2410.0, "HalfCheetah-v5": 5819.0, "Walker2d-v5": 3479.0,
              "Swimmer-v5": 282.0, "Ant-v5": 1327.0}
@@ -171,7 +171,7 @@ def our_curve(run_dir: str) -> list[tuple[int, float, float]]:
 
 
 # ------------------------------------------------------------------------ sections
-def section_runs(args) -> list[tuple[str, str, int, callable]]:  # type: ignore[valid-type]
+def section_runs(args) -> list[tuple[str, str, int, Callable[[], dict]]]:
     """(system, env, seed, thunk) for the chosen section, seeds alternating the order."""
     runs = []
     for env_id in args.envs:

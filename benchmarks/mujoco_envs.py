@@ -34,7 +34,7 @@ import statistics
 import time
 from collections.abc import Callable
 
-import _path  # noqa: F401  (first: keeps benchmarks/mujoco.py from shadowing mujoco)
+import _path  # noqa: F401  (before any import of mujoco: benchmarks/mujoco.py would shadow it)
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode

@@ -43,7 +43,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from types import SimpleNamespace
 
-import _path  # noqa: F401  (first: keeps benchmarks/mujoco.py from shadowing mujoco)
+import _path  # noqa: F401  (before any import of mujoco: benchmarks/mujoco.py would shadow it)
 import numpy as np
 import torch
 from torch import nn
@@ -422,7 +422,7 @@ class ManualPPO:
 
     def __init__(self, policy: GaussianPolicy, value: ValueNetwork, cfg: Zoo):
         self.cfg = cfg
-        self.net = ppo_fast.StackedActorCritic(policy, value, "relu")
+        self.net = ppo_fast.StackedActorCritic(policy, value)
         self.net.load()
         self.p, self.g = self.net.p, self.net.g
         self.params = [self.net.flat]

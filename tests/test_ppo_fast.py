@@ -56,7 +56,7 @@ def test_loss_and_gradient_equal_autograd(hidden, activation, clip_vf):
     params = [*policy.parameters(), *value.parameters()]
     grads = torch.autograd.grad(loss, params)
 
-    net = ppo_fast.StackedActorCritic(policy, value, activation)
+    net = ppo_fast.StackedActorCritic(policy, value)
     net.load()
     fast_loss, fast_pg, fast_vl, *_ = net.loss_and_grad(
         obs, actions, old_log_prob, adv, ret, old_values, clip, clip_vf, vf_coef, ent_coef)

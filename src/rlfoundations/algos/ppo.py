@@ -64,7 +64,7 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         if self.s.fast_update and self.fast_refused is None:
             assert isinstance(self.value, ppo_fast.ValueNetwork)
             self.fast = ppo_fast.StackedActorCritic(self.policy,  # type: ignore[arg-type]
-                                                    self.value, self.policy.activation)
+                                                    self.value)
         self._adam_loaded = False
 
     def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:

@@ -138,9 +138,9 @@ class StackedActorCritic:
     """The policy mean and the critic as one stacked network over a flat buffer; the PPO
     loss's gradient by hand (see the module docstring)."""
 
-    def __init__(self, policy: GaussianPolicy, value: ValueNetwork, activation: str):
+    def __init__(self, policy: GaussianPolicy, value: ValueNetwork):
         pl, vl = linears(policy.mean_net), linears(value.net)
-        self.act_dim, self.tanh = policy.act_dim, activation == "tanh"
+        self.act_dim, self.tanh = policy.act_dim, policy.activation == "tanh"
         sizes = [policy.obs_dim] + [m.out_features for m in pl]
         self.depth = len(pl)
         self.shapes: dict[str, tuple[int, ...]] = {"log_std": (self.act_dim,)}
