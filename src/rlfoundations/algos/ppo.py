@@ -97,9 +97,9 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
             self._adam_loaded = True
         lr = self.optimizer.param_groups[0]["lr"]
         # Denormal floats (below 1.2e-38) as 0 during the update: on HalfCheetah-v5 (Adam's
-        # moments of tiny gradients) they made it 15 to 25% slower. Only here: flushing
-        # everywhere changed the rounding, and so the pinned results, of the lesson's
-        # REINFORCE. torch has no getter for the flag, so it is set back to off (the default).
+        # moments of tiny gradients) they made it 15 to 25% slower. Only here, since the
+        # flag is process-wide and a library call should not change a caller's arithmetic.
+        # torch has no getter for the flag, so it is set back to off (the default).
         torch.set_flush_denormal(True)
         try:
             return ppo_fast.ppo_epochs(fast, obs, actions, adv, ret, old_values, self.s, clip,
