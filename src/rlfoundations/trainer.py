@@ -117,7 +117,7 @@ class Trainer:
         torch.manual_seed(s.seed)
         self.target = target_for(s.env, s.target)
         self.run_dir = self._prepare_run_dir(resume)
-        self.envs = make_env(s.env, s.num_envs)
+        self.envs = make_env(s.env, s.num_envs, lean=s.lean_env)
         rng = np.random.default_rng(s.seed)
         self.agent: Algorithm = ALGORITHMS[algo](
             s, self.envs.single_observation_space, self.envs.single_action_space, rng)

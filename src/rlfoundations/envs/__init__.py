@@ -10,7 +10,8 @@ random actions, see benchmarks/env_throughput.py):
   call, several times one CartPole step (6.5 us).
 
 MuJoCo robots (Hopper-v5, HalfCheetah-v5, ...; ``pip install 'rlfoundations[mujoco]'``) have
-no native batch and take SerialVectorEnv: at 1 to 8 envs it matched stepping the envs
+no native batch and take SerialVectorEnv (Hopper, Walker2d and HalfCheetah with the lean step
+of ``rlfoundations.envs.lean``): at 1 to 8 envs it matched stepping the envs
 directly and beat SyncVectorEnv, and AsyncVectorEnv was 3 to 8x slower on the shared 2-core
 machine (benchmarks/mujoco_envs.py, docs/benchmarks.md). Rendering them headless needs
 ``prepare_rendering`` (MUJOCO_GL=egl).
@@ -105,11 +106,13 @@ def check_spaces(env_id: str, observation_space, action_space) -> None:
 
 
 def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
-             **kwargs) -> VectorEnv:
+             lean: bool = True, **kwargs) -> VectorEnv:
     """``num_envs`` copies of ``env_id`` as one Gymnasium vector env.
 
     ``native`` forces (True) or forbids (False) the numpy-batched implementation; None picks
-    it when available and ``num_envs >= NATIVE_MIN_ENVS``. The envs are not reset here:
+    it when available and ``num_envs >= NATIVE_MIN_ENVS``. ``lean``: Hopper-v5, Walker2d-v5
+    and HalfCheetah-v5 step through ``rlfoundations.envs.lean`` (the same MDP bit for bit,
+    less Python per step); False: Gymnasium's own step. The envs are not reset here:
     the rollout's first ``reset(seed=seed)`` seeds them (a SerialVectorEnv or Pendulum batch
     gives env i seed + i; Gymnasium's CartPoleVectorEnv draws all from one seeded RNG).
     """
@@ -118,7 +121,7 @@ def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
     spec = check_env_id(env_id)
     num_envs = int(num_envs)
     try:
-        envs = _build(env_id, spec, num_envs, native, kwargs)
+        envs = _build(env_id, spec, num_envs, native, lean, kwargs)
     except (gym.error.DependencyNotInstalled, ImportError) as exc:
         if needs_mujoco(spec):
             raise ValueError(f"{env_id} needs MuJoCo, which is not installed: "
@@ -150,7 +153,8 @@ def set_rng_states(envs: VectorEnv, states: list) -> None:
         envs.np_random.bit_generator.state = states[0]
 
 
-def _build(env_id: str, spec, num_envs: int, native: bool | None, kwargs: dict) -> VectorEnv:
+def _build(env_id: str, spec, num_envs: int, native: bool | None, lean: bool,
+           kwargs: dict) -> VectorEnv:
     """The vector env itself: native batch, Gymnasium's vector entry point, or serial."""
     use_native = num_envs >= NATIVE_MIN_ENVS if native is None else native
     envs: VectorEnv | None = None
@@ -164,8 +168,13 @@ def _build(env_id: str, spec, num_envs: int, native: bool | None, kwargs: dict) 
         elif native:
             raise ValueError(f"{env_id} has no native batched implementation")
     if envs is None:
+        if lean and needs_mujoco(spec):
+            from rlfoundations.envs.lean import lean_spec
+
+            spec = lean_spec(spec) or spec
+
         def thunk():
-            env = gym.make(env_id, disable_env_checker=True, **kwargs)
+            env = gym.make(spec, disable_env_checker=True, **kwargs)
             try:
                 check_spaces(env_id, env.observation_space, env.action_space)
             except ValueError:
