@@ -285,7 +285,9 @@ class Actor:
             a = out.argmax(-1) if deterministic else (out + self._noise(out.shape)).argmax(-1)
             return a, a
         a = out if deterministic else out + np.exp(self.log_std) * self._noise(out.shape)
-        env_a = a if self.low is None else np.clip(a, self.low, self.high)
+        # np.clip(a, low, high) without its Python wrapper (about 4 us of a MuJoCo step's
+        # overhead here): the same floats, NaN included.
+        env_a = a if self.low is None else np.minimum(np.maximum(a, self.low), self.high)
         return a, env_a
 
 
