@@ -7,7 +7,9 @@ Systems, each stepped with pre-drawn uniform random actions (drawn before the cl
 
 * ``direct``: N ``gym.make`` envs stepped in a Python loop, reset by hand when an episode
   ends (the floor for anything that steps them one by one in this process);
-* ``SerialVectorEnv``: rlfoundations.envs.make_env (NEXT_STEP autoreset, no infos);
+* ``SerialVectorEnv``: rlfoundations.envs.make_env (NEXT_STEP autoreset, no infos), with
+  the lean step of rlfoundations.envs.lean for Hopper, Walker2d and HalfCheetah;
+* ``Serial, Gymnasium's step``: the same with ``lean=False``;
 * ``SyncVectorEnv``: gymnasium.vector.SyncVectorEnv (NEXT_STEP autoreset);
 * ``AsyncVectorEnv``: gymnasium.vector.AsyncVectorEnv(shared_memory=True), one subprocess
   per env, so the workers can use the second core;
@@ -89,6 +91,7 @@ def systems(env_id: str) -> dict[str, Callable[[int], object]]:
     return {
         "direct": lambda n: Direct(env_id, n),
         "SerialVectorEnv": lambda n: Gym(make_env(env_id, n)),
+        "Serial, Gymnasium's step": lambda n: Gym(make_env(env_id, n, lean=False)),
         "SyncVectorEnv": lambda n: Gym(gym.vector.SyncVectorEnv(
             [fn] * n, autoreset_mode=AutoresetMode.NEXT_STEP)),
         "AsyncVectorEnv": lambda n: Gym(gym.vector.AsyncVectorEnv(

@@ -166,3 +166,29 @@ def test_reward_scaler_rollout_matches_step_by_step_and_keeps_inputs():
     np.testing.assert_array_equal(out, ref)
     np.testing.assert_array_equal(rewards, raw)
     assert not np.allclose(out, rewards)
+
+
+@pytest.mark.parametrize("with_valid", [True, False])
+def test_reward_scaler_one_env_fast_path_is_the_step_by_step_scaler_bit_for_bit(with_valid):
+    """scale_rollout's Python-float path for one env against __call__ at every step: the
+    outputs and the state after three rollouts, exactly; the clip is reached both ways."""
+    rng = np.random.default_rng(4)
+    a, b = RewardScaler(1, 0.99, clip=0.3), RewardScaler(1, 0.99, clip=0.3)
+    outs = []
+    for k in range(3):
+        rewards = rng.normal(0.0, 3.0, size=(300, 1))
+        dones = rng.random((300, 1)) < 0.02
+        valid = rng.random((300, 1)) < 0.95 if with_valid else None
+        out = a.scale_rollout(rewards, dones, valid)
+        ref = np.stack([b(rewards[t], dones[t], None if valid is None else valid[t])
+                        for t in range(300)])
+        np.testing.assert_array_equal(out, ref)
+        outs.append(out)
+        for key, value in a.state_dict().items():
+            np.testing.assert_array_equal(value, b.state_dict()[key])
+            assert value.dtype == b.state_dict()[key].dtype
+        if k == 1:  # frozen: neither moves
+            a.eval()
+            b.eval()
+    outs = np.concatenate(outs)
+    assert (outs == 0.3).sum() >= 5 and (outs == -0.3).sum() >= 5
