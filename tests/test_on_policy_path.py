@@ -165,6 +165,41 @@ def test_one_env_fast_path_is_the_batched_episodes_path(env_id):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
 
 
+@pytest.mark.parametrize(("env_id", "T"), [("CartPole-v1", 70), ("Pendulum-v1", 150),
+                                           ("Hopper-v5", 64)])
+def test_one_env_steps_fast_path_is_the_batched_steps_path(env_id, T):
+    """Collector._one_env_steps and the generic _batched_steps: the same batches, episodes
+    carried across calls, autoreset steps and logged returns, to the bit."""
+    if env_id == "Hopper-v5":
+        pytest.importorskip("mujoco")
+    runs = []
+    for fast in (True, False):
+        envs = make_env(env_id, 1)
+        torch.manual_seed(3)
+        obs_dim, act = envs.single_observation_space.shape[0], envs.single_action_space
+        policy = (CategoricalPolicy(obs_dim, 2) if env_id == "CartPole-v1"
+                  else GaussianPolicy(obs_dim, act.shape[0], log_std_init=0.5))
+        actor = NumpyActor(policy, np.random.default_rng(5), act)
+        c = Collector(envs, actor, seed=11)
+        runs.append([c._one_env_steps(T) if fast else c._batched_steps(T) for _ in range(6)])
+        runs[-1].append((c._after_done.copy(), c._ep_return.copy(), c._ep_length.copy()))
+    *fast, state_a = runs[0]
+    *ref, state_b = runs[1]
+    for x, y in zip(state_a, state_b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    ended = 0
+    for a, b in zip(fast, ref, strict=True):
+        assert a.episode_returns == b.episode_returns  # exactly, not approximately
+        assert a.episode_lengths == b.episode_lengths
+        assert a.episode_end_steps == b.episode_end_steps
+        ended += len(a.episode_returns)
+        for f in ("obs", "actions", "rewards", "terminated", "truncated", "valid"):
+            x, y = getattr(a, f), getattr(b, f)
+            assert x.dtype == y.dtype, f
+            np.testing.assert_array_equal(x, y, err_msg=f)
+    assert ended >= 2 and not all(a.valid.all() for a in fast)  # episodes ended and autoreset
+
+
 # ------------------------------------------------------------------ PPO behaviour
 def _ppo(**kw) -> tuple[PPO, Batch]:
     s = dataclasses.replace(settings_for("ppo", env="CartPole-v1", preset="none"),

@@ -182,6 +182,50 @@ class Collector:
 
     def steps(self, T: int) -> Batch:
         """``T`` steps of each env (T * N transitions, autoreset steps marked invalid)."""
+        if self.n == 1 and isinstance(self.envs, SerialVectorEnv):
+            return self._one_env_steps(T)
+        return self._batched_steps(T)
+
+    def _one_env_steps(self, T: int) -> Batch:
+        """``steps(T)`` for one env, with its bookkeeping in Python scalars instead of (1,)
+        arrays: at one MuJoCo env (the Zoo's setting) the batched loop's dozen numpy calls a
+        step cost about as much as the policy's forward. Same batch, same random numbers,
+        same carried episodes (tests/test_on_policy_path.py compares the two)."""
+        assert isinstance(self.envs, SerialVectorEnv)
+        obs = self._reset() if self._obs is None else self._obs
+        act, env_act = self.actor.act(obs)
+        obs_b, act_b, rew_b, term_b, trunc_b, valid_b = self._alloc(T, obs, np.asarray(act))
+        returns, lengths, ends = [], [], []
+        after_done = bool(self._after_done[0])
+        ep_return, ep_length = float(self._ep_return[0]), int(self._ep_length[0])
+        counted = 0
+        step_one = self.envs.step_one
+        for t in range(T):
+            valid = not after_done
+            obs_b[t], act_b[t], valid_b[t, 0] = obs, act, valid
+            o, r, term, trunc = step_one(env_act[0])
+            obs = self._seen(np.asarray(o)[None])
+            rew_b[t, 0], term_b[t, 0], trunc_b[t, 0] = r, term, trunc
+            if valid:
+                ep_return += float(rew_b[t, 0])
+                ep_length += 1
+                counted += 1
+            after_done = bool(valid and (term or trunc))
+            if after_done:
+                returns.append(ep_return)
+                lengths.append(ep_length)
+                ends.append(counted)
+                ep_return, ep_length = 0.0, 0
+            if t + 1 < T:
+                act, env_act = self.actor.act(obs)
+        obs_b[T] = obs
+        self._obs = obs
+        self._after_done[0] = after_done
+        self._ep_return[0], self._ep_length[0] = ep_return, ep_length
+        return Batch(obs_b, act_b, rew_b, term_b, trunc_b, valid_b, returns, lengths, ends)
+
+    def _batched_steps(self, T: int) -> Batch:
+        """``steps(T)`` for any vector env (the reference for ``_one_env_steps``)."""
         obs = self._reset() if self._obs is None else self._obs
         act, env_act = self.actor.act(obs)
         obs_b, act_b, rew_b, term_b, trunc_b, valid_b = self._alloc(T, obs, np.asarray(act))

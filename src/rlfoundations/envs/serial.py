@@ -60,6 +60,18 @@ class SerialVectorEnv(VectorEnv):
         return (self._obs.copy(), self._rewards.copy(), self._terminated.copy(),
                 self._truncated.copy(), {})
 
+    def step_one(self, action):
+        """``step`` of env 0 unbatched, for a one-env collector: (obs, reward, terminated,
+        truncated), the same NEXT_STEP autoreset, without the batch arrays and their copies."""
+        env = self.envs[0]
+        if self._autoreset[0]:
+            obs, _ = env.reset()
+            reward, terminated, truncated = 0.0, False, False
+        else:
+            obs, reward, terminated, truncated, _ = env.step(action)
+        self._autoreset[0] = terminated or truncated
+        return obs, reward, terminated, truncated
+
     def rng_states(self) -> list:
         """Each env's numpy Generator state (JSON-able), for checkpoints."""
         return [env.unwrapped.np_random.bit_generator.state for env in self.envs]
