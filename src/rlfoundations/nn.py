@@ -285,10 +285,11 @@ class Actor:
             a = out.argmax(-1) if deterministic else (out + self._noise(out.shape)).argmax(-1)
             return a, a
         a = out if deterministic else out + np.exp(self.log_std) * self._noise(out.shape)
-        # np.clip(a, low, high) without its Python wrapper (about 4 us of a MuJoCo step's
+        if self.low is None or self.high is None:
+            return a, a
+        # np.clip(a, low, high) without its Python wrapper (about 1 us of a MuJoCo step's
         # overhead here): the same floats, NaN included.
-        env_a = a if self.low is None else np.minimum(np.maximum(a, self.low), self.high)
-        return a, env_a
+        return a, np.minimum(np.maximum(a, self.low), self.high)
 
 
 class TorchActor(Actor):
