@@ -8,7 +8,7 @@ Systems, each stepped with pre-drawn uniform random actions (drawn before the cl
 * ``direct``: N ``gym.make`` envs stepped in a Python loop, reset by hand when an episode
   ends (the floor for anything that steps them one by one in this process);
 * ``SerialVectorEnv``: rlfoundations.envs.make_env (NEXT_STEP autoreset, no infos), with
-  the lean step of rlfoundations.envs.lean for Hopper, Walker2d and HalfCheetah;
+  the lean step of rlfoundations.envs.lean for Hopper and Walker2d;
 * ``Serial, Gymnasium's step``: the same with ``lean=False``;
 * ``SyncVectorEnv``: gymnasium.vector.SyncVectorEnv (NEXT_STEP autoreset);
 * ``AsyncVectorEnv``: gymnasium.vector.AsyncVectorEnv(shared_memory=True), one subprocess

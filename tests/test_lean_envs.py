@@ -24,10 +24,6 @@ CASES = [
     ("Hopper-v5", {"healthy_state_range": (-1.0, 1.0), "ctrl_cost_weight": 0.1}),
     ("Walker2d-v5", {}),
     ("Walker2d-v5", {**UPRIGHT, "forward_reward_weight": 2.0, "ctrl_cost_weight": 0.1}),
-    ("HalfCheetah-v5", {}),
-    ("HalfCheetah-v5", {"exclude_current_positions_from_observation": False,
-                        "forward_reward_weight": 0.5, "ctrl_cost_weight": 1.0,
-                        "reset_noise_scale": 0.5}),
 ]
 
 
@@ -59,8 +55,7 @@ def test_lean_step_is_gymnasiums_bit_for_bit(env_id, kwargs):
             o1, _ = ref.reset()
             o2, _ = lean.reset()
             np.testing.assert_array_equal(o1, o2)
-    if env_id != "HalfCheetah-v5":
-        assert unhealthy >= 5  # the health check said no, ending an episode or not
+    assert unhealthy >= 5  # the health check said no, ending an episode or not
     ref.close()
     lean.close()
 
@@ -103,6 +98,7 @@ def test_a_renamed_gymnasium_setting_falls_back_to_gymnasiums_step(monkeypatch):
 
 
 def test_lean_spec_only_replaces_the_gymnasium_classes_it_was_written_for():
+    assert lean_spec(gym.spec("HalfCheetah-v5")) is None
     assert lean_spec(gym.spec("Ant-v5")) is None
     assert lean_spec(gym.spec("Pendulum-v1")) is None
     moved = dataclasses.replace(gym.spec("Hopper-v5"), entry_point="somewhere:Else")

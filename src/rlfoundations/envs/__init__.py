@@ -10,8 +10,8 @@ random actions, see benchmarks/env_throughput.py):
   call, several times one CartPole step (6.5 us).
 
 MuJoCo robots (Hopper-v5, HalfCheetah-v5, ...; ``pip install 'rlfoundations[mujoco]'``) have
-no native batch and take SerialVectorEnv (Hopper, Walker2d and HalfCheetah with the lean step
-of ``rlfoundations.envs.lean``): at 1 to 8 envs it matched stepping the envs
+no native batch and take SerialVectorEnv (Hopper and Walker2d with the lean step of
+``rlfoundations.envs.lean``): at 1 to 8 envs it matched stepping the envs
 directly and beat SyncVectorEnv, and AsyncVectorEnv was 3 to 8x slower on the shared 2-core
 machine (benchmarks/mujoco_envs.py, docs/benchmarks.md). Rendering them headless needs
 ``prepare_rendering`` (MUJOCO_GL=egl).
@@ -110,8 +110,8 @@ def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
     """``num_envs`` copies of ``env_id`` as one Gymnasium vector env.
 
     ``native`` forces (True) or forbids (False) the numpy-batched implementation; None picks
-    it when available and ``num_envs >= NATIVE_MIN_ENVS``. ``lean``: Hopper-v5, Walker2d-v5
-    and HalfCheetah-v5 step through ``rlfoundations.envs.lean`` (the same MDP bit for bit,
+    it when available and ``num_envs >= NATIVE_MIN_ENVS``. ``lean``: Hopper-v5 and Walker2d-v5
+    step through ``rlfoundations.envs.lean`` (the same MDP bit for bit,
     less Python per step); False: Gymnasium's own step. The envs are not reset here:
     the rollout's first ``reset(seed=seed)`` seeds them (a SerialVectorEnv or Pendulum batch
     gives env i seed + i; Gymnasium's CartPoleVectorEnv draws all from one seeded RNG).

@@ -1,11 +1,14 @@
-"""A lean ``step`` for three of Gymnasium's MuJoCo robots: Hopper-v5, Walker2d-v5, HalfCheetah-v5.
+"""A lean ``step`` for two of Gymnasium's MuJoCo robots: Hopper-v5 and Walker2d-v5.
 
-Why by hand: around each physics step Gymnasium's own ``step`` spends about as much time in
+Why by hand: around each physics step Gymnasium's own ``step`` spends almost as much time in
 small numpy calls as MuJoCo spends simulating. Hopper-v5, measured on this project's 2-core
-machine: 217 us a step, of which ``mj_step`` (4 frames) is 114 us; ``is_healthy`` runs
-twice (each time concatenating the state vector and reducing it), ``np.clip`` goes through
-its Python wrapper, positions are flattened into copies. No maintained package steps the v5
-robots any faster on a CPU (envpool ships its own v4-era MuJoCo envs, a different MDP).
+machine (benchmarks/lean_envs.py): 226 us a step, of which the physics is 122 us;
+``is_healthy`` runs twice (each time concatenating the state vector and reducing it),
+``np.clip`` goes through its Python wrapper, positions are flattened into copies. The lean
+step takes 185 us (Walker2d-v5: 213 -> 179). HalfCheetah-v5's own step has no health check
+and nothing comparable to win (a lean version measured the same, so there is none). No
+maintained package steps the v5 robots faster on a CPU (envpool ships its own v4-era MuJoCo
+envs, a different MDP).
 
 What stays the same: these classes *are* Gymnasium's envs (subclasses, built by
 ``gym.make`` from the same spec, so the same model, reset, wrappers and time limit). Only
@@ -25,21 +28,21 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 
-_COMMON = ("_forward_reward_weight", "_ctrl_cost_weight",
-           "_exclude_current_positions_from_observation")
-_UPRIGHT = (*_COMMON, "_healthy_reward", "_terminate_when_unhealthy", "_healthy_z_range",
-            "_healthy_angle_range")
+_SETTINGS = ("_forward_reward_weight", "_ctrl_cost_weight",
+             "_exclude_current_positions_from_observation", "_healthy_reward",
+             "_terminate_when_unhealthy", "_healthy_z_range", "_healthy_angle_range")
 
 
-class _Lean(MujocoEnv):
-    """``lean``: whether the parent env has every setting this step reads."""
+class _LeanUpright(MujocoEnv):
+    """Hopper and Walker2d: a reward for staying healthy, termination when not, velocities
+    clipped to +-10 in the observation. ``lean``: whether the parent env has every setting
+    (``SETTINGS``) this step reads."""
 
-    SETTINGS: tuple[str, ...] = ()
+    SETTINGS: tuple[str, ...] = _SETTINGS
     lean = False
     # The parent's settings this step reads (declared, not defined: ``hasattr`` checks them).
     _forward_reward_weight: float
@@ -49,31 +52,10 @@ class _Lean(MujocoEnv):
     _terminate_when_unhealthy: bool
     _healthy_z_range: tuple[float, float]
     _healthy_angle_range: tuple[float, float]
-    _healthy_state_range: tuple[float, float]
 
-    def _check_lean(self) -> None:
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
         self.lean = all(hasattr(self, name) for name in self.SETTINGS)
-
-    def _forward(self, action):
-        """do_simulation and x_velocity = (x_after - x_before) / dt, as the parent."""
-        x_before = self.data.qpos[0]
-        self.do_simulation(action, self.frame_skip)
-        x_after = self.data.qpos[0]
-        return x_after, (x_after - x_before) / self.dt
-
-    def _positions(self, obs: np.ndarray) -> int:
-        """Write qpos (without x where excluded) into ``obs``; how many were written."""
-        qpos = self.data.qpos
-        skip = 1 if self._exclude_current_positions_from_observation else 0
-        obs[: qpos.size - skip] = qpos[skip:]
-        return qpos.size - skip
-
-
-class _LeanUpright(_Lean):
-    """Hopper and Walker2d: a reward for staying healthy, termination when not, velocities
-    clipped to +-10 in the observation."""
-
-    SETTINGS: tuple[str, ...] = _UPRIGHT
 
     def _healthy(self) -> bool:
         """The parent's ``is_healthy``: z and the torso angle inside their ranges."""
@@ -85,10 +67,15 @@ class _LeanUpright(_Lean):
     def step(self, action):
         if not self.lean:
             return super().step(action)
-        x_after, x_velocity = self._forward(action)
-        qvel = self.data.qvel
+        qpos, qvel = self.data.qpos, self.data.qvel
+        x_before = qpos[0]
+        self.do_simulation(action, self.frame_skip)
+        x_after = qpos[0]
+        x_velocity = (x_after - x_before) / self.dt
         obs = np.empty(self.observation_space.shape[0])
-        k = self._positions(obs)
+        skip = 1 if self._exclude_current_positions_from_observation else 0
+        k = qpos.size - skip
+        obs[:k] = qpos[skip:]
         # np.clip(qvel, -10, 10) without its Python wrapper: the same floats (NaN included).
         np.minimum(np.maximum(qvel, -10.0), 10.0, out=obs[k:])
         healthy = self._healthy()
@@ -96,8 +83,7 @@ class _LeanUpright(_Lean):
         healthy_reward = healthy * self._healthy_reward
         ctrl_cost = self._ctrl_cost_weight * np.square(action).sum()
         reward = forward_reward + healthy_reward - ctrl_cost
-        info = {"x_position": x_after,
-                "z_distance_from_origin": self.data.qpos[1] - self.init_qpos[1],
+        info = {"x_position": x_after, "z_distance_from_origin": qpos[1] - self.init_qpos[1],
                 "x_velocity": x_velocity, "reward_forward": forward_reward,
                 "reward_ctrl": -ctrl_cost, "reward_survive": healthy_reward}
         if self.render_mode == "human":
@@ -109,11 +95,8 @@ class _LeanUpright(_Lean):
 class LeanHopper(_LeanUpright, HopperEnv):
     """Hopper-v5 (``HopperEnv``) with the lean step."""
 
-    SETTINGS = (*_UPRIGHT, "_healthy_state_range")
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._check_lean()
+    SETTINGS = (*_SETTINGS, "_healthy_state_range")
+    _healthy_state_range: tuple[float, float]
 
     def _healthy(self) -> bool:
         """Hopper's ``is_healthy`` adds: every state entry after the first two (qpos[2:],
@@ -128,39 +111,8 @@ class LeanHopper(_LeanUpright, HopperEnv):
 class LeanWalker2d(_LeanUpright, Walker2dEnv):
     """Walker2d-v5 (``Walker2dEnv``) with the lean step."""
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._check_lean()
 
-
-class LeanHalfCheetah(_Lean, HalfCheetahEnv):
-    """HalfCheetah-v5 (``HalfCheetahEnv``) with the lean step: never terminates, velocities
-    unclipped."""
-
-    SETTINGS = _COMMON
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._check_lean()
-
-    def step(self, action):
-        if not self.lean:
-            return super().step(action)
-        x_after, x_velocity = self._forward(action)
-        obs = np.empty(self.observation_space.shape[0])
-        obs[self._positions(obs):] = self.data.qvel
-        forward_reward = self._forward_reward_weight * x_velocity
-        ctrl_cost = self._ctrl_cost_weight * np.square(action).sum()
-        reward = forward_reward - ctrl_cost
-        info = {"x_position": x_after, "x_velocity": x_velocity,
-                "reward_forward": forward_reward, "reward_ctrl": -ctrl_cost}
-        if self.render_mode == "human":
-            self.render()
-        return obs, reward, False, False, info
-
-
-LEAN = {"Hopper-v5": (HopperEnv, LeanHopper), "Walker2d-v5": (Walker2dEnv, LeanWalker2d),
-        "HalfCheetah-v5": (HalfCheetahEnv, LeanHalfCheetah)}
+LEAN = {"Hopper-v5": (HopperEnv, LeanHopper), "Walker2d-v5": (Walker2dEnv, LeanWalker2d)}
 """Env id -> (Gymnasium's class its spec names, the lean subclass)."""
 
 
