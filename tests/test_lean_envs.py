@@ -113,3 +113,17 @@ def test_make_env_steps_the_lean_envs_unless_told_not_to():
         assert type(make_env(env_id, 1, lean=False).envs[0].unwrapped) is parent
     envs = make_env("Hopper-v5", 1)
     assert envs.envs[0].spec.max_episode_steps == 1000  # the TimeLimit is Gymnasium's
+
+
+def test_the_lean_env_setting_reaches_training_and_evaluation():
+    from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
+
+    from rlfoundations.trainer import Trainer, settings_for
+
+    for lean, cls in ((True, LeanHopper), (False, HopperEnv)):
+        t = Trainer(settings_for("ppo", env="Hopper-v5", lean_env=lean, save=False, quiet=True,
+                                 eval_episodes=2))
+        assert type(t.envs.envs[0].unwrapped) is cls
+        assert type(t.evaluator.envs.envs[0].unwrapped) is cls
+        t.envs.close()
+        t.evaluator.close()

@@ -15,10 +15,11 @@ from rlfoundations.runs import atomic_write
 class Evaluator:
     """``episodes`` episodes at once, one per env, with the deterministic policy (argmax,
     or the Gaussian mean). The envs are seeded once (``seed``), so successive evaluations
-    see fresh start states from one reproducible stream."""
+    see fresh start states from one reproducible stream. ``lean``: as ``make_env``'s."""
 
-    def __init__(self, policy: Policy, env_id: str, episodes: int = 20, seed: int = 10_000):
-        self.envs = make_env(env_id, episodes)
+    def __init__(self, policy: Policy, env_id: str, episodes: int = 20, seed: int = 10_000,
+                 lean: bool = True):
+        self.envs = make_env(env_id, episodes, lean=lean)
         actor = make_actor(policy, np.random.default_rng(seed), self.envs.single_action_space)
         self.collector = Collector(self.envs, actor, seed, transform=frozen_transform(policy))
 

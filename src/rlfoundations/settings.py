@@ -136,8 +136,9 @@ class TrainSettings:
     torch_threads: Count = 1
     """torch intra-op threads (one is fastest for these small networks)."""
     lean_env: bool = True
-    """Hopper-v5 and Walker2d-v5 step through rlfoundations.envs.lean: the same MDP bit for
-    bit as Gymnasium's, with less Python per step; off: Gymnasium's step."""
+    """Hopper-v5 and Walker2d-v5 step through rlfoundations.envs.lean (training and
+    evaluation): the same MDP bit for bit as Gymnasium's, with less Python per step; off:
+    Gymnasium's step."""
 
     @property
     def budget(self) -> int:

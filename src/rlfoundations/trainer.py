@@ -125,7 +125,8 @@ class Trainer:
         self.collector = Collector(self.envs, self.agent.actor, s.seed,
                                    spec.max_episode_steps or 100_000,
                                    transform=getattr(self.agent, "obs_normalizer", None))
-        self.evaluator = Evaluator(self.agent.policy, s.env, s.eval_episodes, s.seed + 10_000)
+        self.evaluator = Evaluator(self.agent.policy, s.env, s.eval_episodes, s.seed + 10_000,
+                                   lean=s.lean_env)
         columns = EPISODE_COLUMNS + ["update", *self.agent.metrics] + EVAL_COLUMNS
         self.log = ProgressLog(self.run_dir / "progress.csv" if self.run_dir else None, columns)
         self.state = RunState(next_eval=s.eval_every or None)
