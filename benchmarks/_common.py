@@ -173,12 +173,13 @@ def machine() -> dict[str, str]:
             "python": platform.python_version(), "torch": torch.__version__,
             "gymnasium": gym.__version__, "numpy": np.__version__,
             "date": time.strftime("%Y-%m-%d %H:%M")}
-    try:
-        import stable_baselines3
+    from importlib.metadata import PackageNotFoundError, version
 
-        info["stable_baselines3"] = stable_baselines3.__version__
-    except ImportError:
-        pass
+    for package in ("stable_baselines3", "mujoco"):  # the versions without importing them
+        try:
+            info[package] = version(package.replace("_", "-"))
+        except PackageNotFoundError:
+            pass
     return info
 
 
