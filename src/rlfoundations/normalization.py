@@ -245,7 +245,8 @@ class RewardScaler(_Switch):
         """``scale_rollout`` for one env (T, 1) in Python floats: the operations of
         ``__call__`` and ``RunningMeanStd.update_from_moments`` in the same order, so the
         same floats (a test compares them bit for bit), without the ten numpy calls on
-        one-element arrays that each step costs there (36 us a step here, against 0.8)."""
+        one-element arrays that each step costs there (benchmarks/one_env_paths.py: 18 us a
+        step here, against 0.5)."""
         gamma, eps, clip, train = self.gamma, self.eps, self.clip, self.training
         G = float(self.returns[0])
         mean, var, count = float(self.rms.mean), float(self.rms.var), self.rms.count
