@@ -454,8 +454,9 @@ class ManualPPO:
     def update(self, data, gen: torch.Generator) -> dict[str, float]:
         obs, actions, advantages, returns = data
         sums, norms, steps = ppo_fast.ppo_epochs(
-            self.net, obs, actions, advantages, returns, returns, self.settings,
-            self.cfg.clip_range, self.cfg.lr, gen)
+            self.net, obs, actions, self.net.log_prob(obs, actions), advantages, returns,
+            returns, self.settings, self.cfg.clip_range, self.cfg.lr, gen,
+            self.settings.n_epochs)
         return {"loss": float(sums[0]) / steps, "grad_norm": norms / steps}
 
 

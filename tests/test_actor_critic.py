@@ -147,3 +147,54 @@ def test_same_seed_same_result(algo):
 def test_ppo_settings_are_checked(bad, match):
     with pytest.raises(ValueError, match=match):
         settings_for("ppo", **bad)
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_recompute_advantages_uses_the_critic_each_epoch_left(fast, monkeypatch):
+    """Before every epoch but the first, A_t and R_t are GAE on the same scaled rewards with
+    the critic as the previous epoch left it; the reward scaler moves once per rollout."""
+    from rlfoundations.advantages import gae
+    from rlfoundations.algos.base import flat, values_of
+    from rlfoundations.envs import make_env
+
+    def agent(recompute: bool) -> tuple[PPO, Collector]:
+        s = PPOSettings(env="Pendulum-v1", num_envs=2, n_steps=64, batch_size=32, n_epochs=3,
+                        hidden=(16, 16), vf_hidden=(16, 16), normalize_reward=True,
+                        fast_update=fast, recompute_advantages=recompute,
+                        total_timesteps=10_000)
+        envs = make_env(s.env, s.num_envs)
+        torch.manual_seed(0)
+        a = PPO(s, envs.single_observation_space, envs.single_action_space,
+                np.random.default_rng(0))
+        return a, Collector(envs, a.actor, 0, 200)
+
+    (a, collector), (once, _) = agent(True), agent(False)
+    batch = collector.steps(64)
+    scaler = a.reward_scaler
+    assert scaler is not None
+    seen: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+    inner = a._fast_epochs if fast else a._epochs
+
+    def spy(obs, actions, old_log_prob, adv, ret, old_values, clip, n_epochs):
+        v = values_of(a.value, batch.obs)  # the critic now
+        seen.append((adv.clone(), ret.clone(), old_log_prob.clone()))
+        expected.append(flat(batch, *gae(rewards, v[:-1], v[1:], batch.terminated,
+                                         batch.truncated, a.s.gamma, a.s.gae_lambda,
+                                         batch.valid))[2:])
+        assert n_epochs == 1
+        return inner(obs, actions, old_log_prob, adv, ret, old_values, clip, n_epochs)
+
+    expected: list[list[torch.Tensor]] = []
+    rewards = once.scaled_rewards(batch)  # the same rollout through an equal, fresh scaler
+    monkeypatch.setattr(a, "_fast_epochs" if fast else "_epochs", spy)
+    a.update(batch)
+    assert len(seen) == 3
+    for (adv, ret, _), (adv_e, ret_e) in zip(seen, expected, strict=True):
+        torch.testing.assert_close(adv, adv_e)
+        torch.testing.assert_close(ret, ret_e)
+    assert not torch.allclose(seen[0][0], seen[2][0])  # the critic moved, so A_t did
+    for _, _, old_log_prob in seen[1:]:  # the ratio's denominator stays pi_old
+        torch.testing.assert_close(old_log_prob, seen[0][2])
+    assert once.reward_scaler is not None  # scaled once, not once per epoch:
+    assert scaler.rms.count == once.reward_scaler.rms.count
+    np.testing.assert_array_equal(scaler.returns, once.reward_scaler.returns)

@@ -135,7 +135,9 @@ def agent(fast: bool, **overrides) -> tuple[PPO, Collector]:
 @pytest.mark.parametrize("overrides", [
     {}, {"activation": "tanh", "clip_range_vf": 0.2, "max_grad_norm": None, "ent_coef": 0.01,
          "anneal_lr": True, "anneal_clip": True},
-    {"target_kl": 0.002, "normalize_advantage": False}, {"adam_eps": 0.5}])
+    {"target_kl": 0.002, "normalize_advantage": False}, {"adam_eps": 0.5},
+    {"recompute_advantages": True, "normalize_reward": True},
+    {"recompute_advantages": True, "target_kl": 0.002}])
 def test_updates_match_the_reference_path(overrides):
     (ref, c_ref), (fast, _) = agent(False, **overrides), agent(True, **overrides)
     assert ref.fast is None and fast.fast is not None

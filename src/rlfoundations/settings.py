@@ -237,6 +237,9 @@ class PPOSettings(ActorCriticSettings):
     """Clip V around V_old by this much in the value loss (None: no clipping)."""
     target_kl: Positive | None = None
     """Stop the epochs early when the approximate KL exceeds 1.5 x this (None: never)."""
+    recompute_advantages: bool = False
+    """Compute A_t and R_t again before every epoch but the first, with the critic as the
+    last epoch left it (Andrychowicz et al. 2021, sec. 3.5); False: once per rollout."""
     fast_update: bool = True
     """Take the gradient steps with the hand-written backward pass
     (``rlfoundations.algos.ppo_fast``) where the networks allow it (a Gaussian MLP policy and

@@ -203,19 +203,26 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
             group["lr"] = group["initial_lr"] * factor
         return self.learn(batch, left) | {"lr": self.s.lr * factor}
 
-    def advantages(self, batch: Batch, gae_lambda: float
+    def scaled_rewards(self, batch: Batch) -> np.ndarray:
+        """The rewards the advantages are computed on, (T, N): r / std(discounted return)
+        step by step with reward scaling (its running statistics move once per call), else
+        r times reward_scale."""
+        if self.reward_scaler is not None:
+            done = batch.terminated | batch.truncated
+            return self.reward_scaler.scale_rollout(batch.rewards, done, batch.valid)
+        return batch.rewards * self.s.reward_scale
+
+    def advantages(self, batch: Batch, gae_lambda: float, rewards: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A_t, returns A_t + V(s_t), V(s_t)), each (T, N), by GAE(gamma, ``gae_lambda``) on
-        rewards times reward_scale; V = 0 without a critic, so lambda = 1 gives G_t."""
+        ``rewards`` (default: :meth:`scaled_rewards`) with the critic as it is now; V = 0
+        without a critic, so lambda = 1 gives G_t."""
         if self.value is None:
             v = np.zeros(batch.obs.shape[:2])
         else:
             v = values_of(self.value, batch.obs)
-        if self.reward_scaler is not None:  # r / std(discounted return), step by step
-            done = batch.terminated | batch.truncated
-            rewards = self.reward_scaler.scale_rollout(batch.rewards, done, batch.valid)
-        else:
-            rewards = batch.rewards * self.s.reward_scale
+        if rewards is None:
+            rewards = self.scaled_rewards(batch)
         advantages, returns = gae(rewards, v[:-1], v[1:], batch.terminated, batch.truncated,
                                   self.s.gamma, gae_lambda, batch.valid)
         return advantages, returns, v[:-1]

@@ -7,8 +7,9 @@ For each rollout, ``n_epochs`` passes over shuffled minibatches of
     L^VF       = mean_t (V_phi(s_t) - R_t)^2      (optionally clipped around V_old)
     L          = L^CLIP + vf_coef L^VF - ent_coef mean_t H[pi_theta(.|s_t)]
 
-with A_t from GAE(gamma, lambda) (normalized per minibatch), R_t = A_t + V_old(s_t),
-gradient-norm clipping, optional linear annealing of lr and eps, and an optional early
+with A_t from GAE(gamma, lambda) (normalized per minibatch), R_t = A_t + V_old(s_t)
+(with ``recompute_advantages``, A_t and R_t from the current critic before every epoch but
+the first, while pi_old and V_old stay the rollout's), gradient-norm clipping, optional linear annealing of lr and eps, and an optional early
 stop of the epochs once the approximate KL(pi_old || pi) exceeds 1.5 target_kl. The
 optional value clipping is Stable-Baselines3's: V is clipped to V_old +- clip_range_vf
 before the squared error (not the max of clipped and unclipped errors, as in baselines).
@@ -70,25 +71,48 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
     def learn(self, batch: Batch, budget_left: float) -> dict[str, float]:
         s = self.s
         assert self.value is not None
-        advantages, returns, values = self.advantages(batch, s.gae_lambda)
+        rewards = self.scaled_rewards(batch)  # once: the reward scaler's statistics move once
+        advantages, returns, values = self.advantages(batch, s.gae_lambda, rewards)
         obs, actions, adv, ret, old_values = flat(batch, advantages, returns, values)
         clip = s.clip_range * (budget_left if s.anneal_clip else 1.0)
         m = len(obs)
+        per_epoch = -(-m // s.batch_size)
+        epochs = self._fast_epochs if self.fast is not None else self._epochs
+        old_log_prob = self._log_prob(obs, actions)  # pi_old: the policy that collected
+        if not s.recompute_advantages:
+            sums, norms, steps = epochs(obs, actions, old_log_prob, adv, ret, old_values, clip,
+                                        s.n_epochs)
+        else:  # A_t and R_t again before every pass, from the critic as the last pass left it
+            sums, norms, steps = torch.zeros(6), 0.0, 0
+            for epoch in range(s.n_epochs):
+                if epoch:
+                    advantages, returns, _ = self.advantages(batch, s.gae_lambda, rewards)
+                    adv, ret = flat(batch, advantages, returns)[2:]
+                e_sums, e_norms, e_steps = epochs(obs, actions, old_log_prob, adv, ret,
+                                                  old_values, clip, 1)
+                sums, norms, steps = sums + e_sums, norms + e_norms, steps + e_steps
+                if e_steps < per_epoch:
+                    break  # the target KL was exceeded: no more epochs
         names = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
-        if self.fast is not None:
-            sums, norms, steps = self._fast_epochs(obs, actions, adv, ret, old_values, clip)
-        else:
-            sums, norms, steps = self._epochs(obs, actions, adv, ret, old_values, clip)
         means = (sums / max(steps, 1)).tolist()
         return dict(zip(names, means, strict=True)) | {
             "grad_norm": norms / max(steps, 1), "clip_range": clip,
             "explained_variance": explained_variance(values[batch.valid], returns[batch.valid]),
-            "epochs_run": steps / max(1, -(-m // s.batch_size))}
+            "epochs_run": steps / per_epoch}
 
-    def _fast_epochs(self, obs: torch.Tensor, actions: torch.Tensor, adv: torch.Tensor,
-                     ret: torch.Tensor, old_values: torch.Tensor, clip: float
-                     ) -> tuple[torch.Tensor, float, int]:
-        """The epochs on the stacked networks; the modules get the new parameters back."""
+    @torch.no_grad()
+    def _log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log pi_old(a_t|s_t), on the path that takes the steps."""
+        if self.fast is not None:
+            self.fast.load()
+            return self.fast.log_prob(obs, actions)
+        return self.policy.log_prob_entropy(obs, actions)[0]
+
+    def _fast_epochs(self, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
+                     adv: torch.Tensor, ret: torch.Tensor, old_values: torch.Tensor,
+                     clip: float, n_epochs: int) -> tuple[torch.Tensor, float, int]:
+        """``n_epochs`` passes on the stacked networks; the modules get the new parameters
+        back."""
         assert self.fast is not None
         fast = self.fast
         fast.load()  # the modules own the parameters (a restored snapshot included)
@@ -102,8 +126,8 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         # torch has no getter for the flag, so it is set back to off (the default).
         torch.set_flush_denormal(True)
         try:
-            return ppo_fast.ppo_epochs(fast, obs, actions, adv, ret, old_values, self.s, clip,
-                                       lr, self.generator)
+            return ppo_fast.ppo_epochs(fast, obs, actions, old_log_prob, adv, ret, old_values,
+                                       self.s, clip, lr, self.generator, n_epochs)
         finally:
             torch.set_flush_denormal(False)
             fast.store()
@@ -117,20 +141,19 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         super().load_checkpoint(tensors, state)
         self._adam_loaded = False  # the fast path reads Adam's state again at its next update
 
-    def _epochs(self, obs: torch.Tensor, actions: torch.Tensor, adv: torch.Tensor,
-                ret: torch.Tensor, old_values: torch.Tensor, clip: float
-                ) -> tuple[torch.Tensor, float, int]:
-        """The reference: autograd through the modules, ``torch.optim.Adam``; (sums of the
-        six losses and statistics, the sum of gradient norms, gradient steps)."""
+    def _epochs(self, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
+                adv: torch.Tensor, ret: torch.Tensor, old_values: torch.Tensor, clip: float,
+                n_epochs: int) -> tuple[torch.Tensor, float, int]:
+        """The reference: ``n_epochs`` passes with autograd through the modules,
+        ``torch.optim.Adam``; (sums of the six losses and statistics, the sum of gradient
+        norms, gradient steps)."""
         s, value = self.s, self.value
         assert value is not None
-        with torch.no_grad():
-            old_log_prob, _ = self.policy.log_prob_entropy(obs, actions)
         m = len(obs)
         sums = torch.zeros(6)
         norms = 0.0
         steps = 0
-        for _ in range(s.n_epochs):
+        for _ in range(n_epochs):
             perm = torch.randperm(m, generator=self.generator)
             for start in range(0, m, s.batch_size):
                 idx = perm[start:start + s.batch_size]

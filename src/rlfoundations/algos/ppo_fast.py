@@ -307,25 +307,25 @@ def activation_backward_reference(dh: torch.Tensor, h: torch.Tensor, tanh: bool
 
 
 def ppo_epochs(net: StackedActorCritic, obs: torch.Tensor, actions: torch.Tensor,
-               adv: torch.Tensor, ret: torch.Tensor, old_values: torch.Tensor, s: Any,
-               clip: float, lr: float, generator: torch.Generator | None
+               old_log_prob: torch.Tensor, adv: torch.Tensor, ret: torch.Tensor,
+               old_values: torch.Tensor, s: Any, clip: float, lr: float,
+               generator: torch.Generator | None, n_epochs: int
                ) -> tuple[torch.Tensor, float, int]:
-    """``s.n_epochs`` passes of minibatch steps over one rollout, as ``PPO.learn``'s
-    reference loop takes them (the same shuffles from ``generator``, the same clipping of
+    """``n_epochs`` passes of minibatch steps over one rollout, as ``PPO._epochs``, the
+    reference loop, takes them (the same shuffles from ``generator``, the same clipping of
     the gradient norm, the same early stop on the target KL): (sums of loss, pg_loss,
     value_loss, entropy, approx_kl, clip_fraction; the sum of gradient norms; steps)."""
-    old_log_prob = net.log_prob(obs, actions)
     m = len(obs)
     d_o, d_a = obs.shape[1], actions.shape[1]
     # one table, so a minibatch is one gather and then column views
     table = torch.cat([obs, actions, torch.stack([old_log_prob, adv, ret, old_values], 1)], 1)
     per_epoch = -(-m // s.batch_size)
     # one row of numbers a step: the six metrics and the gradient norm, summed at the end
-    record = torch.zeros(s.n_epochs * per_epoch, 7)
+    record = torch.zeros(n_epochs * per_epoch, 7)
     steps = 0
     grad, max_norm = net.grad, s.max_grad_norm
     i_lp, i_adv = d_o + d_a, d_o + d_a + 1
-    for _ in range(s.n_epochs):
+    for _ in range(n_epochs):
         shuffled = table[torch.randperm(m, generator=generator)]
         for start in range(0, m, s.batch_size):
             rows = shuffled[start:start + s.batch_size]
