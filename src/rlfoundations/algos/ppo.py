@@ -9,10 +9,11 @@ For each rollout, ``n_epochs`` passes over shuffled minibatches of
 
 with A_t from GAE(gamma, lambda) (normalized per minibatch), R_t = A_t + V_old(s_t)
 (with ``recompute_advantages``, A_t and R_t from the current critic before every epoch but
-the first, while pi_old and V_old stay the rollout's), gradient-norm clipping, optional linear annealing of lr and eps, and an optional early
-stop of the epochs once the approximate KL(pi_old || pi) exceeds 1.5 target_kl. The
-optional value clipping is Stable-Baselines3's: V is clipped to V_old +- clip_range_vf
-before the squared error (not the max of clipped and unclipped errors, as in baselines).
+the first, while pi_old and V_old stay the rollout's), gradient-norm clipping, optional
+linear annealing of lr and eps, and an optional early stop of the epochs once the
+approximate KL(pi_old || pi) exceeds 1.5 target_kl. The optional value clipping is
+Stable-Baselines3's: V is clipped to V_old +- clip_range_vf before the squared error (not
+the max of clipped and unclipped errors, as in baselines).
 
 Two paths take the same gradient steps: the autograd loop below (the reference) and, where
 the networks allow (``fast_update``; a Gaussian MLP policy with a separate critic of the
