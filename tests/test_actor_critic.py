@@ -187,7 +187,7 @@ def test_recompute_advantages_uses_the_critic_each_epoch_left(fast, monkeypatch)
     expected: list[list[torch.Tensor]] = []
     rewards = once.scaled_rewards(batch)  # the same rollout through an equal, fresh scaler
     monkeypatch.setattr(a, "_fast_epochs" if fast else "_epochs", spy)
-    a.update(batch)
+    metrics = a.update(batch)
     assert len(seen) == 3
     for (adv, ret, _), (adv_e, ret_e) in zip(seen, expected, strict=True):
         torch.testing.assert_close(adv, adv_e)
@@ -195,6 +195,9 @@ def test_recompute_advantages_uses_the_critic_each_epoch_left(fast, monkeypatch)
     assert not torch.allclose(seen[0][0], seen[2][0])  # the critic moved, so A_t did
     for _, _, old_log_prob in seen[1:]:  # the ratio's denominator stays pi_old
         torch.testing.assert_close(old_log_prob, seen[0][2])
+    adv0, ret0 = (x.double() for x in seen[0][:2])  # R - V_old = A, so EV = 1 - Var A / Var R
+    assert metrics["explained_variance"] == pytest.approx(
+        1.0 - float(adv0.var(unbiased=False) / ret0.var(unbiased=False)), rel=1e-4)
     assert once.reward_scaler is not None  # scaled once, not once per epoch:
     assert scaler.rms.count == once.reward_scaler.rms.count
     np.testing.assert_array_equal(scaler.returns, once.reward_scaler.returns)

@@ -86,9 +86,9 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         else:  # A_t and R_t again before every pass, from the critic as the last pass left it
             sums, norms, steps = torch.zeros(6), 0.0, 0
             for epoch in range(s.n_epochs):
-                if epoch:
-                    advantages, returns, _ = self.advantages(batch, s.gae_lambda, rewards)
-                    adv, ret = flat(batch, advantages, returns)[2:]
+                if epoch:  # (the metrics below stay those of the rollout's critic)
+                    adv_e, ret_e, _ = self.advantages(batch, s.gae_lambda, rewards)
+                    adv, ret = flat(batch, adv_e, ret_e)[2:]
                 e_sums, e_norms, e_steps = epochs(obs, actions, old_log_prob, adv, ret,
                                                   old_values, clip, 1)
                 sums, norms, steps = sums + e_sums, norms + e_norms, steps + e_steps
