@@ -331,3 +331,46 @@ def test_env_that_raises_keeps_what_was_done(tmp_path):
     assert read_json(tmp_path / "r" / "summary.json")["error"].startswith("RuntimeError")
     load_policy(tmp_path / "r")  # the model of what was learned, and a checkpoint to resume
     assert (tmp_path / "r" / "checkpoint.safetensors").is_file()
+
+
+_SIGNAL_ON_A_THREAD = """
+import signal, sys, threading, time
+from pathlib import Path
+from rlfoundations.experiments.sweep import make_jobs, run_jobs
+
+out = Path(sys.argv[1])
+jobs = make_jobs("reinforce", [{}], range(2), out,
+                 common={"episodes": 100000, "eval_every": 0, "eval_episodes": 2})
+
+def fire():  # the kernel may hand a process's SIGINT to any of its threads: here, this one
+    runs = [out / "default" / f"seed{i}" / "progress.csv" for i in range(2)]
+    while not all(r.is_file() for r in runs):
+        time.sleep(0.2)
+    signal.pthread_kill(threading.get_ident(), signal.SIGINT)
+
+threading.Thread(target=fire, daemon=True).start()
+try:
+    run_jobs(jobs, out, workers=2, progress=False)
+except KeyboardInterrupt:
+    sys.exit(130)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="pthread_kill, /proc")
+def test_ctrl_c_that_lands_on_another_thread_still_stops_the_sweep(tmp_path):
+    """A SIGINT delivered to a helper thread only flags the main thread; a sweep blocked
+    waiting for its workers must still see it, tell them, and end (it once hung)."""
+    out = tmp_path / "sw"
+    proc = subprocess.Popen([sys.executable, "-c", _SIGNAL_ON_A_THREAD, str(out)], env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    for i in range(2):
+        summary = json.loads((out / "default" / f"seed{i}" / "summary.json").read_text())
+        assert summary["interrupted"]

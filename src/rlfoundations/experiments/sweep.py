@@ -42,6 +42,7 @@ from rlfoundations.runs import atomic_write, write_json
 
 MAX_TRIES = 3  # runs of a job whose worker died, before it is recorded as failed
 GRACE_S = 60.0  # how long an interrupted sweep waits for its running jobs to save
+POLL_S = 0.5  # the longest the sweep waits on its workers before it looks for a Ctrl-C
 TRACEBACK_FILE = "traceback.txt"
 RESERVED = ("seed", "run_dir", "quiet", "save")  # set by the sweep itself, per job
 
@@ -358,7 +359,11 @@ def _run_local(jobs: list[Job], todo: list[int], workers: int, record: Record, b
                 w.job = queue.popleft()
                 w.conn.send(jobs[w.job])
             busy = [w for w in pool if w.job is not None]
-            collect(wait([x for w in busy for x in (w.conn, w.proc.sentinel)]))
+            # A timeout, so that a Ctrl-C is seen even when the kernel hands the SIGINT to
+            # another thread (rich's, torch's): Python then only flags the main thread, which
+            # would sleep on in the poll until a job ended.
+            collect(wait([x for w in busy for x in (w.conn, w.proc.sentinel)],
+                         timeout=POLL_S))
     except KeyboardInterrupt:
         # No new job starts. The running ones get SIGINT (a terminal's Ctrl-C has sent it
         # already; their handler ignores the second), save, and send their results.
@@ -469,7 +474,8 @@ def _run_ray(jobs: list[Job], todo: list[int], workers: int, record: Record, bar
         pending = {remote.remote(jobs[i]): i for i in todo}
         try:
             while pending:
-                finished, _ = ray.wait(list(pending), num_returns=1)
+                # a timeout for the same reason as the local loop's (Ray's threads)
+                finished, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
                 for ref in finished:
                     i = pending.pop(ref)
                     try:
