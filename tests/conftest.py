@@ -45,3 +45,18 @@ def counting_env():
 def _headless(monkeypatch):
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     monkeypatch.setenv("SDL_AUDIODRIVER", "dummy")
+
+
+@pytest.fixture(autouse=True)
+def _sigint_disposition_kept():
+    """A test that leaves SIGINT changed (ignored, say) changes every later test in its
+    process, and every child it starts: a child started with SIGINT ignored never sees a
+    Ctrl-C. Fail the test that did it, and put the disposition back."""
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    yield
+    after = signal.getsignal(signal.SIGINT)
+    if after is not before:
+        signal.signal(signal.SIGINT, before)
+        pytest.fail(f"the test left SIGINT's handler {after!r} (it was {before!r})")
