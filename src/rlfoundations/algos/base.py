@@ -97,10 +97,15 @@ def grad_norm(params: list[nn.Parameter], max_norm: float | None) -> float:
 def flat(batch: Batch, *arrays: np.ndarray) -> list[torch.Tensor]:
     """obs, actions and any (T, N) arrays at the valid steps, as torch tensors (M, ...)."""
     valid = batch.valid
-    out = [torch.from_numpy(np.ascontiguousarray(batch.obs[:-1][valid])),
-           torch.from_numpy(np.ascontiguousarray(batch.actions[valid]))]
-    out += [torch.from_numpy(np.ascontiguousarray(a[valid], dtype=np.float32)) for a in arrays]
-    return out
+    return [torch.from_numpy(np.ascontiguousarray(batch.obs[:-1][valid])),
+            torch.from_numpy(np.ascontiguousarray(batch.actions[valid])),
+            *flat_arrays(batch, *arrays)]
+
+
+def flat_arrays(batch: Batch, *arrays: np.ndarray) -> list[torch.Tensor]:
+    """(T, N) arrays at the valid steps, as float32 torch tensors (M,)."""
+    return [torch.from_numpy(np.ascontiguousarray(a[batch.valid], dtype=np.float32))
+            for a in arrays]
 
 
 def explained_variance(values: np.ndarray, returns: np.ndarray) -> float:

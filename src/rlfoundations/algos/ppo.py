@@ -29,7 +29,7 @@ import torch
 
 from rlfoundations.advantages import normalize
 from rlfoundations.algos import ppo_fast
-from rlfoundations.algos.base import OnPolicyAlgorithm, explained_variance, flat
+from rlfoundations.algos.base import OnPolicyAlgorithm, explained_variance, flat, flat_arrays
 from rlfoundations.rollout import Batch
 from rlfoundations.settings import PPOSettings
 
@@ -79,6 +79,8 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         m = len(obs)
         per_epoch = -(-m // s.batch_size)
         epochs = self._fast_epochs if self.fast is not None else self._epochs
+        if self.fast is not None:  # the modules own the parameters (a restored snapshot too);
+            self.fast.load()       # each epoch on the stacked networks stores them back
         old_log_prob = self._log_prob(obs, actions)  # pi_old: the policy that collected
         if not s.recompute_advantages:
             sums, norms, steps = epochs(obs, actions, old_log_prob, adv, ret, old_values, clip,
@@ -88,7 +90,7 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
             for epoch in range(s.n_epochs):
                 if epoch:  # (the metrics below stay those of the rollout's critic)
                     adv_e, ret_e, _ = self.advantages(batch, s.gae_lambda, rewards)
-                    adv, ret = flat(batch, adv_e, ret_e)[2:]
+                    adv, ret = flat_arrays(batch, adv_e, ret_e)
                 e_sums, e_norms, e_steps = epochs(obs, actions, old_log_prob, adv, ret,
                                                   old_values, clip, 1)
                 sums, norms, steps = sums + e_sums, norms + e_norms, steps + e_steps
@@ -105,18 +107,16 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
     def _log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """log pi_old(a_t|s_t), on the path that takes the steps."""
         if self.fast is not None:
-            self.fast.load()
             return self.fast.log_prob(obs, actions)
         return self.policy.log_prob_entropy(obs, actions)[0]
 
     def _fast_epochs(self, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
                      adv: torch.Tensor, ret: torch.Tensor, old_values: torch.Tensor,
                      clip: float, n_epochs: int) -> tuple[torch.Tensor, float, int]:
-        """``n_epochs`` passes on the stacked networks; the modules get the new parameters
-        back."""
+        """``n_epochs`` passes on the stacked networks, which ``learn`` loaded from the
+        modules; the modules get the new parameters back."""
         assert self.fast is not None
         fast = self.fast
-        fast.load()  # the modules own the parameters (a restored snapshot included)
         if not self._adam_loaded:
             fast.load_adam(self.optimizer)
             self._adam_loaded = True
