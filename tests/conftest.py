@@ -47,6 +47,15 @@ def _headless(monkeypatch):
     monkeypatch.setenv("SDL_AUDIODRIVER", "dummy")
 
 
+def sigint_default() -> None:
+    """A ``preexec_fn``: in the child, before exec, SIGINT as a terminal delivers it, whatever
+    this process inherited (a suite started in the background, ``make test &``, has SIGINT
+    ignored, and a child started so keeps ignoring it: it would never see a test's Ctrl-C)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.fixture(autouse=True)
 def _sigint_disposition_kept():
     """A test that leaves SIGINT changed (ignored, say) changes every later test in its

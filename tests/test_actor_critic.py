@@ -173,6 +173,8 @@ def test_recompute_advantages_uses_the_critic_each_epoch_left(fast, monkeypatch)
     scaler = a.reward_scaler
     assert scaler is not None
     seen: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+    expected: list[list[torch.Tensor]] = []
+    rewards = once.scaled_rewards(batch)  # the same rollout through an equal, fresh scaler
     inner = a._fast_epochs if fast else a._epochs
 
     def spy(obs, actions, old_log_prob, adv, ret, old_values, clip, n_epochs):
@@ -184,8 +186,6 @@ def test_recompute_advantages_uses_the_critic_each_epoch_left(fast, monkeypatch)
         assert n_epochs == 1
         return inner(obs, actions, old_log_prob, adv, ret, old_values, clip, n_epochs)
 
-    expected: list[list[torch.Tensor]] = []
-    rewards = once.scaled_rewards(batch)  # the same rollout through an equal, fresh scaler
     monkeypatch.setattr(a, "_fast_epochs" if fast else "_epochs", spy)
     metrics = a.update(batch)
     assert len(seen) == 3

@@ -13,6 +13,7 @@ import pytest
 from rlfoundations.cli import main
 from rlfoundations.evaluate import load_policy
 from rlfoundations.runs import read_json, read_progress
+from tests.conftest import sigint_default
 
 SUMMARY_KEYS = {"algo", "env", "seed", "episodes", "env_steps", "train_wall_s", "train_cpu_s",
                 "solved", "solved_at_env_steps", "solved_at_train_wall_s", "final_eval_mean",
@@ -113,10 +114,7 @@ def test_sigint_leaves_complete_files(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-X", "faulthandler", "-m", "rlfoundations", "train", "reinforce",
          "--episodes", "100000", "--run-dir", str(run), "--quiet", "--eval-every", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
-        # Ctrl-C as a terminal delivers it, whatever this process inherited: a child
-        # started with SIGINT ignored keeps ignoring it, and the run would never stop
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=sigint_default)
     deadline = time.time() + 60
 
     def rows() -> int:  # data rows of progress.csv (the initial checkpoint writes a header)

@@ -18,6 +18,7 @@ import pytest
 
 from rlfoundations.cli import main
 from rlfoundations.experiments.sweep import Job, check_ray_address, grid, make_jobs, run_jobs
+from tests.conftest import sigint_default
 
 ROOT = Path(__file__).resolve().parents[1]
 RLF = [sys.executable, "-m", "rlfoundations"]
@@ -86,19 +87,12 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
-def _sigint_default() -> None:
-    """In the child before exec: SIGINT as a terminal delivers it, whatever this process
-    inherited (a suite started in the background, `make test &`, has SIGINT ignored, and a
-    child started so keeps ignoring it: the sweep would never see the test's Ctrl-C)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def _long_sweep(out: Path, seeds: int = 4) -> subprocess.Popen:
     return subprocess.Popen(
         [*RLF, "sweep", "reinforce", "--set", "episodes=100000", *TINY, "--seeds", str(seeds),
          "--workers", "2", "--out", str(out)], env=_env(), cwd=out.parent,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-        preexec_fn=_sigint_default)
+        preexec_fn=sigint_default)
 
 
 def _wait_for(cond, timeout: float = 60.0) -> None:
@@ -371,7 +365,7 @@ def test_ctrl_c_that_lands_on_another_thread_still_stops_the_sweep(tmp_path):
     out = tmp_path / "sw"
     proc = subprocess.Popen([sys.executable, "-c", _SIGNAL_ON_A_THREAD, str(out)], env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, preexec_fn=_sigint_default)
+                            start_new_session=True, preexec_fn=sigint_default)
     try:
         _, err = proc.communicate(timeout=90)
     finally:
