@@ -108,21 +108,30 @@ def test_gae_truncation_bootstraps_but_stops_the_trace():
     assert adv[0, 0] == pytest.approx(1.0 + 0.9 * 5.0)
 
 
-@pytest.mark.parametrize("layout", ["episodic", "carried"])
+@pytest.mark.parametrize("layout", ["episodic", "carried", "segments", "one env"])
 def test_discounted_cumsum_fast_path_matches_the_reference_loop(layout):
-    """The lfilter path (episodic layout: nothing after a column's first done) and the loop
-    (episodes carried across the batch) against discounted_cumsum_reference."""
+    """Each fast path against discounted_cumsum_reference, bit for bit: lfilter over all
+    columns (episodic layout: nothing after a column's first done), the loop (many episodes
+    carried across the batch), one filter per episode segment (a few ends within a long
+    batch, some columns without any), and one env with one end (a robot's rollout)."""
     rng = np.random.default_rng(0)
-    T, N = 40, 6
+    T, N = {"segments": (200, 5), "one env": (512, 1)}.get(layout, (40, 6))
     x = rng.normal(size=(T, N))
     done = rng.random((T, N)) < 0.1
     if layout == "episodic":
         ends = rng.integers(1, T, size=N)
         done = np.arange(T)[:, None] == ends[None, :] - 1
         x = np.where(np.arange(T)[:, None] < ends[None, :], x, 0.0)
+    elif layout == "segments":
+        done = np.zeros((T, N), dtype=bool)
+        done[[3, 50, 51, 120], [0, 0, 2, 3]] = True
+        done[T - 1, 4] = True  # at the last step: no reset inside the batch
+    elif layout == "one env":
+        done = np.zeros((T, N), dtype=bool)
+        done[300, 0] = True
     fast = discounted_cumsum(x, 0.9, done)
     np.testing.assert_array_equal(fast, discounted_cumsum_reference(x, 0.9, done))
-    if layout == "carried":  # resets matter here: ignoring them gives another answer
+    if layout != "episodic":  # resets matter here: ignoring them gives another answer
         assert not np.allclose(fast, discounted_cumsum_reference(x, 0.9))
 
 

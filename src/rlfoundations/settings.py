@@ -133,8 +133,12 @@ class TrainSettings:
     """Also log to RUN_DIR/tensorboard (needs the tensorboard extra)."""
     quiet: bool = False
     """No progress bar."""
-    torch_threads: Count = 1
-    """torch intra-op threads (one is fastest for these small networks)."""
+    torch_threads: NonNegativeInt = 1
+    """torch intra-op threads for the updates. One is fastest for small networks. 0: one or
+    two, whichever this run's own updates take less time with, checked again as it goes
+    (rlfoundations.threads; the numbers are the same bit for bit). The HalfCheetah-v5 preset
+    takes 0: on two idle cores its 256-256 update costs a quarter less. A sweep gives each
+    job one unless its settings say otherwise."""
     lean_env: bool = True
     """Hopper-v5 and Walker2d-v5 step through rlfoundations.envs.lean (training and
     evaluation): the same MDP bit for bit as Gymnasium's, with less Python per step; off:

@@ -7,8 +7,9 @@ lives here, once.
 
 Timing: ``train_wall_s`` counts collection and updates only; evaluation, logging and
 file writes are excluded, so "time to solve" measures learning, not bookkeeping;
-``train_cpu_s`` is this thread's CPU time over the same spans (everything in training runs
-on this thread: the envs, one torch thread), the clock to compare on a busy machine.
+``train_cpu_s`` is the CPU time of the threads that train over the same spans, the clock to
+compare on a busy machine: this thread's (the envs and torch run on it) with one torch
+thread, the process's with more (torch's other threads; any waiting they spin is counted).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from rlfoundations.settings import (
     settings_class,
     validate,
 )
+from rlfoundations.threads import ThreadChooser
 
 EPISODE_COLUMNS = ["kind", "env_steps", "wall_s", "episode", "return", "length"]
 EVAL_COLUMNS = ["eval_mean", "eval_std"]
@@ -94,7 +96,7 @@ class RunState:
     updates: int = 0
     env_steps: int = 0  # of the batches fully processed (logged)
     train_s: float = 0.0
-    train_cpu_s: float = 0.0  # this thread's CPU time over the same spans as train_s
+    train_cpu_s: float = 0.0  # CPU time over the same spans as train_s (see above)
     next_eval: int | None = None
     evaluated_at: int | None = None
     solved_at: tuple[int, float] | None = None
@@ -102,6 +104,7 @@ class RunState:
     checkpoint_at: int = 0  # env_steps of the last checkpoint
     diverged_at: int | None = None
     returns: list[float] = field(default_factory=list)
+    updates_by_torch_threads: dict[str, int] = field(default_factory=dict)
 
 
 class Trainer:
@@ -113,7 +116,8 @@ class Trainer:
     def __init__(self, settings: TrainSettings, resume: bool = False):
         s = self.s = check(settings)
         algo = self.algo_name = s.algo
-        torch.set_num_threads(s.torch_threads)
+        self.threads = ThreadChooser(s.torch_threads)
+        torch.set_num_threads(self.threads.outside)
         torch.manual_seed(s.seed)
         self.target = target_for(s.env, s.target)
         self.run_dir = self._prepare_run_dir(resume)
@@ -259,18 +263,23 @@ class Trainer:
         last_flush = last_checkpoint = time.perf_counter()
         interrupted = False
         progress = _Progress(f"{self.algo_name} {s.env}", agent.budget()[0], quiet=s.quiet)
+        cpu_clock = time.thread_time if self.threads.most == 1 else time.process_time
         try:
             if self._last_good is None:
                 self._checkpoint()  # the initial state: a good model to fall back to
             while not agent.finished():
                 self._at_boundary = False  # from here until the batch is logged
-                t0, c0 = time.perf_counter(), time.thread_time()
+                t0, c0 = time.perf_counter(), cpu_clock()
                 start = agent.env_steps
                 batch = agent.collect(self.collector)
-                # a batch of nothing but autoreset steps has nothing to learn from
-                metrics = agent.update(batch) if batch.num_steps else None
+                metrics = None  # a batch of nothing but autoreset steps has nothing to learn
+                if batch.num_steps:
+                    with self.threads.update() as n:
+                        metrics = agent.update(batch)
+                    used = st.updates_by_torch_threads
+                    used[str(n)] = used.get(str(n), 0) + 1
                 st.train_s += time.perf_counter() - t0
-                st.train_cpu_s += time.thread_time() - c0
+                st.train_cpu_s += cpu_clock() - c0
                 for r, n, end in zip(batch.episode_returns, batch.episode_lengths,
                                      batch.episode_end_steps, strict=True):
                     st.returns.append(r)
@@ -345,6 +354,7 @@ class Trainer:
             "solved_at_env_steps": None if st.solved_at is None else st.solved_at[0],
             "solved_at_train_wall_s": None if st.solved_at is None else round(st.solved_at[1], 4),
             "final_eval_mean": st.last_eval[0], "final_eval_std": st.last_eval[1],
+            "updates_by_torch_threads": dict(sorted(st.updates_by_torch_threads.items())),
         }
         if interrupted:
             summary["interrupted"] = True

@@ -135,17 +135,16 @@ def _run_job(job: Job, run_dir: str | None = None) -> dict:
     """One job: its summary (with ``status``), or a failed result. Never raises Exception.
 
     ``run_dir``: train there instead of ``job.run_dir`` (a Ray task's temporary folder)."""
-    import torch
-
     from rlfoundations.checkpoint import CHECKPOINT_FILE
     from rlfoundations.trainer import resume, train
 
-    torch.set_num_threads(1)
     where = Job(job.algo, job.settings, job.label, job.seed, run_dir or job.run_dir)
     Path(where.run_dir, TRACEBACK_FILE).unlink(missing_ok=True)  # from a failed earlier try
     # _done() has checked that whatever is in the folder is this job's own unfinished run:
     # with a checkpoint it continues from there, else it starts over.
     kwargs = where.as_kwargs()  # overwrite=True among them
+    # one torch thread a job (the sweep runs one per core) unless the sweep's settings say
+    kwargs.setdefault("torch_threads", 1)
     folder = Path(where.run_dir)
     try:
         if (folder / CHECKPOINT_FILE).is_file() and (folder / "config.json").is_file():

@@ -1,0 +1,112 @@
+"""The thread count of the updates: the timed choice, and the numbers it must not change."""
+
+from __future__ import annotations
+
+import hashlib
+
+import pytest
+import torch
+
+from rlfoundations.threads import AUTO, ThreadChooser
+from rlfoundations.trainer import Trainer, settings_for
+
+
+def drive(chooser: ThreadChooser, cost: dict[int, float], updates: int) -> list[int]:
+    """The counts chosen for ``updates`` updates whose time is ``cost[n]``."""
+    chosen = []
+    for _ in range(updates):
+        n = chooser._next()
+        chooser.record(n, cost[n])
+        chosen.append(n)
+    return chosen
+
+
+def test_it_alternates_then_keeps_the_faster_and_probes_the_other_again():
+    chooser = ThreadChooser(AUTO, probes=2, probe_every=5, cores=2)
+    cost = {1: 1.0, 2: 0.5}
+    first = drive(chooser, cost, 6)
+    assert first == [1, 2, 1, 2, 1, 2]  # the first of each (thread pool start) not counted
+    assert drive(chooser, cost, 4) == [2, 2, 2, 2]
+    # the machine changes: now one thread is faster; the probe after 5 choices finds it
+    cost = {1: 0.4, 2: 0.9}
+    later = drive(chooser, cost, 8)
+    assert later[0] == 2  # the fifth choice since both were timed, then the probe:
+    assert later[1:3] == [1, 1]  # the other count for probes=2 updates
+    assert later[3:] == [1] * 5  # its median beats two threads' (now stale) 0.5
+    assert chooser.used == {1: 10, 2: 8}
+
+
+def test_a_fixed_count_or_one_core_leaves_nothing_to_choose():
+    assert set(drive(ThreadChooser(3), {3: 1.0}, 5)) == {3}
+    assert ThreadChooser(3).outside == 3
+    one_core = ThreadChooser(AUTO, cores=1)
+    assert one_core.options == [1] and one_core.most == 1
+
+
+def test_update_sets_the_count_and_puts_it_back():
+    chooser = ThreadChooser(AUTO, probes=1, cores=2)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        seen = []
+        for _ in range(4):
+            with chooser.update() as n:
+                seen.append((n, torch.get_num_threads()))
+            assert torch.get_num_threads() == 1
+        assert seen == [(1, 1), (2, 2), (1, 1), (2, 2)]
+    finally:
+        torch.set_num_threads(before)
+
+
+def params_hash(trainer: Trainer) -> str:
+    h = hashlib.sha256()
+    for m in trainer.agent.modules().values():
+        for v in m.state_dict().values():
+            h.update(v.numpy().tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("threads", [2, AUTO])
+def test_halfcheetah_updates_are_the_same_bit_for_bit_at_any_thread_count(threads):
+    """The preset's 256-256 update with advantages recomputed each epoch (four rollouts):
+    the parameters after it at one thread and at ``threads`` are equal bytes."""
+    pytest.importorskip("mujoco")
+    before = torch.get_num_threads()
+    hashes, used = [], {}
+    try:
+        for n in (1, threads):
+            s = settings_for("ppo", env="HalfCheetah-v5", total_timesteps=3 * 512,
+                             n_epochs=3, eval_every=0, save=False, quiet=True,
+                             torch_threads=n)
+            trainer = Trainer(s)
+            summary = trainer.run()
+            hashes.append(params_hash(trainer))
+            used = summary["updates_by_torch_threads"]
+    finally:
+        torch.set_num_threads(before)
+    assert hashes[0] == hashes[1]
+    if threads == AUTO:  # both counts tried, alternating
+        assert used == ({"1": 2, "2": 2} if ThreadChooser(AUTO).most == 2 else {"1": 4})
+    else:
+        assert used == {"2": 4}
+
+
+def test_a_sweep_job_gets_one_thread_unless_its_settings_say(tmp_path):
+    """The HalfCheetah-v5 preset asks for the timed choice; a sweep runs a job per core, so
+    each of its jobs takes one thread, or what the sweep's own settings give."""
+    pytest.importorskip("mujoco")
+    from rlfoundations.experiments.sweep import Job, _run_job
+    from rlfoundations.runs import read_json
+
+    before = torch.get_num_threads()
+    try:
+        for settings, want in (({}, 1), ({"torch_threads": 2}, 2)):
+            job = Job("ppo", {"env": "HalfCheetah-v5", "total_timesteps": 512, "n_epochs": 1,
+                              "eval_every": 0, "eval_episodes": 1, **settings},
+                      "x", 0, str(tmp_path / str(want)))
+            result = _run_job(job)
+            assert result["status"] == "ok"
+            assert read_json(tmp_path / str(want) / "config.json")["torch_threads"] == want
+            assert result["updates_by_torch_threads"] == {str(want): 1}
+    finally:
+        torch.set_num_threads(before)
