@@ -6,7 +6,8 @@
                                            [--seeds 0 1 2] [--steps 1000000] [--systems ours]
     python benchmarks/mujoco.py pendulums  [--envs InvertedPendulum-v5 ...] [--seeds 0 1 2]
     python benchmarks/mujoco.py table      RESULTS.json [RESULTS.json ...]
-    (each run section also takes --out RESULTS.json, --systems ours sb3, --runs DIR)
+    (each run section also takes --out RESULTS.json, --systems ours sb3, --runs DIR,
+     --sb3-threads N: SB3's torch threads, default 1, its fastest on small networks)
 
 Sections:
 
@@ -27,9 +28,10 @@ pendulums   Time to solve InvertedPendulum-v5 (10-episode evaluation >= 950) and
             after the first update crossing each multiple of ``EVAL_EVERY``).
 
 Clocks: training time excludes evaluation for both systems. Each run records wall time and
-this thread's CPU time; everything either system does in training runs on that thread (the
-envs in-process, one torch thread), so on an otherwise idle machine the two agree, and on a
-shared one CPU time is the fairer clock. The tables show both.
+CPU time: this thread's where a system trains on it alone (the envs in-process, one torch
+thread), so on an otherwise idle machine the two agree, and on a shared one CPU time is the
+fairer clock; the process's where torch has more threads (HalfCheetah-v5's preset, SB3 with
+``--sb3-threads 2``). The tables show both.
 
 Every finished run is added to ``--out`` at once (rewritten atomically), and a rerun with the
 same ``--out`` skips the runs already there: a long benchmark can be stopped and resumed, or
@@ -56,6 +58,8 @@ import numpy as np
 
 PRESETS = _path.HERE / "presets"
 EVAL_EPISODES = 10
+SB3_THREADS = 1
+"""SB3's torch threads (``--sb3-threads``)."""
 ZOO_SCORE = {"Hopper-v5": 2410.0, "HalfCheetah-v5": 5819.0, "Walker2d-v5": 3479.0,
              "Swimmer-v5": 282.0, "Ant-v5": 1327.0}
 """rl-baselines3-zoo benchmark.md, PPO at 1M steps on the v3 envs (one run each)."""
@@ -71,7 +75,8 @@ def preset(env_id: str) -> dict:
 
 # ------------------------------------------------------------------------ SB3's side
 def sb3_model(env_id: str, seed: int):
-    """SB3 PPO with the Zoo's settings for ``env_id`` and VecNormalize, one torch thread."""
+    """SB3 PPO with the Zoo's settings for ``env_id`` and VecNormalize, ``SB3_THREADS``
+    torch threads."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
@@ -79,7 +84,7 @@ def sb3_model(env_id: str, seed: int):
     from stable_baselines3.common.vec_env import VecNormalize
     from torch import nn
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(SB3_THREADS)
     p = preset(env_id)
     env = VecNormalize(make_vec_env(env_id, n_envs=p["num_envs"], seed=seed),
                        norm_obs=p["normalize_obs"], norm_reward=p["normalize_reward"],
@@ -102,10 +107,11 @@ def sb3_act(model, env):
 
 
 def sb3_clocked(model, steps: int, callback=None) -> tuple[float, float]:
-    """model.learn(steps): (wall s, this thread's CPU s)."""
-    t0, c0 = time.perf_counter(), time.thread_time()
+    """model.learn(steps): (wall s, CPU s: this thread's, the process's with more threads)."""
+    cpu = time.thread_time if SB3_THREADS == 1 else time.process_time
+    t0, c0 = time.perf_counter(), cpu()
     model.learn(total_timesteps=steps, callback=callback)
-    return time.perf_counter() - t0, time.thread_time() - c0
+    return time.perf_counter() - t0, cpu() - c0
 
 
 def sb3_fixed(env_id: str, seed: int, steps: int, eval_episodes: int = EVAL_EPISODES) -> dict:
@@ -119,7 +125,7 @@ def sb3_fixed(env_id: str, seed: int, steps: int, eval_episodes: int = EVAL_EPIS
         envs.close()
     env.close()
     return {"env_steps": int(model.num_timesteps), "train_s": wall, "train_cpu_s": cpu,
-            "eval_mean": mean}
+            "eval_mean": mean, "torch_threads": SB3_THREADS}
 
 
 def sb3_solve(env_id: str, seed: int, target: float, every: int, budget: int) -> dict:
@@ -158,6 +164,7 @@ def ours(env_id: str, seed: int, **settings) -> dict:
             "train_cpu_s": s["train_cpu_s"], "eval_mean": s["final_eval_mean"],
             "solved_at_s": s["solved_at_train_wall_s"],
             "solved_at_env_steps": s["solved_at_env_steps"],
+            "updates_by_torch_threads": s["updates_by_torch_threads"],
             "run_dir": s.get("run_dir")}
 
 
@@ -343,7 +350,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--systems", nargs="+", choices=["ours", "sb3"])
     ap.add_argument("--out", default=None, help="results file (default: mujoco-SECTION.json)")
     ap.add_argument("--runs", default=None, help="robot: where our run folders go")
+    ap.add_argument("--sb3-threads", type=int, default=1, help="SB3's torch threads")
     args = ap.parse_args(argv)
+    global SB3_THREADS
+    SB3_THREADS = args.sb3_threads
     if args.section == "table":
         results = [r for f in args.files for r in json.loads(Path(f).read_text())["results"]]
         print_tables(results)
