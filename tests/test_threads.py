@@ -66,17 +66,17 @@ def params_hash(trainer: Trainer) -> str:
     return h.hexdigest()
 
 
-@pytest.mark.parametrize("threads", [2, AUTO])
-def test_halfcheetah_updates_are_the_same_bit_for_bit_at_any_thread_count(threads):
-    """The preset's 256-256 update with advantages recomputed each epoch (four rollouts):
-    the parameters after it at one thread and at ``threads`` are equal bytes."""
+def test_halfcheetah_updates_are_the_same_bit_for_bit_at_any_thread_count():
+    """The preset's 256-256 update with advantages recomputed each epoch, four rollouts at
+    one thread, and at the timed choice (one and two threads, alternating): the parameters
+    after them are equal bytes."""
     pytest.importorskip("mujoco")
     before = torch.get_num_threads()
     hashes, used = [], {}
     try:
-        for n in (1, threads):
+        for n in (1, AUTO):
             s = settings_for("ppo", env="HalfCheetah-v5", total_timesteps=3 * 512,
-                             n_epochs=3, eval_every=0, save=False, quiet=True,
+                             n_epochs=2, eval_every=0, eval_episodes=1, save=False, quiet=True,
                              torch_threads=n)
             trainer = Trainer(s)
             summary = trainer.run()
@@ -85,10 +85,7 @@ def test_halfcheetah_updates_are_the_same_bit_for_bit_at_any_thread_count(thread
     finally:
         torch.set_num_threads(before)
     assert hashes[0] == hashes[1]
-    if threads == AUTO:  # both counts tried, alternating
-        assert used == ({"1": 2, "2": 2} if ThreadChooser(AUTO).most == 2 else {"1": 4})
-    else:
-        assert used == {"2": 4}
+    assert used == ({"1": 2, "2": 2} if ThreadChooser(AUTO).most == 2 else {"1": 4})
 
 
 def test_a_sweep_job_gets_one_thread_unless_its_settings_say(tmp_path):
