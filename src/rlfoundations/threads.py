@@ -8,10 +8,11 @@ runs, and that changes during a run, so the trainer measures: it alternates 1 an
 over the first updates, keeps the faster by the median time, and every ``probe_every``
 updates times the other again for ``probes`` updates.
 
-The count changes the speed only: torch splits these matmuls by rows and batches, not
-along the summed axis, so each number is the same bit for bit (tests/test_threads.py checks
-a HalfCheetah-size PPO update at one and two threads). Collection and evaluation stay on one
-thread.
+The count changes the speed only: with this torch build one and two threads give the same
+numbers bit for bit (the matmuls are split between the threads by rows and batch entries,
+each sum still made by one thread in one order). ``tests/test_threads.py`` checks it on a
+HalfCheetah-size PPO update and fails where a build splits a sum. With the timed choice,
+collection and evaluation run on one thread.
 """
 
 from __future__ import annotations
