@@ -7,7 +7,8 @@
     python benchmarks/mujoco.py pendulums  [--envs InvertedPendulum-v5 ...] [--seeds 0 1 2]
     python benchmarks/mujoco.py table      RESULTS.json [RESULTS.json ...]
     (each run section also takes --out RESULTS.json, --systems ours sb3, --runs DIR,
-     --sb3-threads N: SB3's torch threads, default 1, its fastest on small networks)
+     --sb3-threads N: SB3's torch threads, default 1, its fastest on small networks; its CPU
+     clock is the process's in the throughput and robot sections only)
 
 Sections:
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 
 import pytest
 import torch
@@ -26,14 +27,15 @@ def test_it_alternates_then_keeps_the_faster_and_probes_the_other_again():
     cost = {1: 1.0, 2: 0.5}
     first = drive(chooser, cost, 6)
     assert first == [1, 2, 1, 2, 1, 2]  # the first of each (thread pool start) not counted
-    assert drive(chooser, cost, 4) == [2, 2, 2, 2]
+    middle = drive(chooser, cost, 4)
+    assert middle == [2, 2, 2, 2]
     # the machine changes: now one thread is faster; the probe after 5 choices finds it
     cost = {1: 0.4, 2: 0.9}
     later = drive(chooser, cost, 8)
     assert later[0] == 2  # the fifth choice since both were timed, then the probe:
     assert later[1:3] == [1, 1]  # the other count for probes=2 updates
     assert later[3:] == [1] * 5  # its median beats two threads' (now stale) 0.5
-    assert chooser.used == {1: 10, 2: 8}
+    assert Counter(first + middle + later) == {1: 10, 2: 8}
 
 
 def test_a_fixed_count_or_one_core_leaves_nothing_to_choose():

@@ -21,7 +21,7 @@ import contextlib
 import os
 import statistics
 import time
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Iterator
 
 import torch
@@ -45,7 +45,6 @@ class ThreadChooser:
         """The count outside updates: collection and evaluation."""
         self.probes, self.probe_every = probes, probe_every
         self.times: dict[int, deque[float]] = {n: deque(maxlen=probes) for n in self.options}
-        self.used: Counter[int] = Counter()
         self._chosen = 0
         self._warm: set[int] = set()
 
@@ -68,9 +67,12 @@ class ThreadChooser:
             torch.set_num_threads(self.outside)
 
     def _next(self) -> int:
+        if len(self.options) == 1:
+            return self.options[0]
         under = [n for n in self.options if len(self.times[n]) < self.probes]
-        if under:  # timed too few times since the start or the last probe: the least used
-            return min(under, key=lambda n: (self.used[n], n))
+        if under:  # timed too few times since the start or the last probe: the least timed
+            # (its warm-up update counted), so the first updates alternate
+            return min(under, key=lambda n: (len(self.times[n]) + (n in self._warm), n))
         best = min(self.options, key=lambda n: statistics.median(self.times[n]))
         self._chosen += 1
         if self._chosen % self.probe_every == 0:
@@ -82,7 +84,6 @@ class ThreadChooser:
     def record(self, n: int, seconds: float) -> None:
         """The time of an update made with ``n`` threads; the first one with each count
         (which starts torch's thread pool) is not counted."""
-        self.used[n] += 1
         if n in self._warm:
             self.times[n].append(seconds)
         else:
