@@ -8,6 +8,7 @@ from collections import Counter
 import pytest
 import torch
 
+from rlfoundations import threads
 from rlfoundations.threads import AUTO, ThreadChooser
 from rlfoundations.trainer import Trainer, settings_for
 
@@ -40,9 +41,48 @@ def test_it_alternates_then_keeps_the_faster_and_probes_the_other_again():
 
 def test_a_fixed_count_or_one_core_leaves_nothing_to_choose():
     assert set(drive(ThreadChooser(3), {3: 1.0}, 5)) == {3}
-    assert ThreadChooser(3).outside == 3
+    assert ThreadChooser(3).between_updates == 3
     one_core = ThreadChooser(AUTO, cores=1)
-    assert one_core.options == [1] and one_core.most == 1
+    assert one_core.options == [1] and one_core.max_threads == 1
+
+
+def test_counts_within_the_margin_do_not_flip_flop():
+    """Once a count is chosen, the other must be faster by more than the margin (5%) to be
+    taken: times that differ by noise keep the choice."""
+    chooser = ThreadChooser(AUTO, probes=3, cores=2)
+
+    def timed(one: float, two: float) -> int:
+        chooser.times[1].extend([one] * 3)
+        chooser.times[2].extend([two] * 3)
+        return chooser._faster()
+
+    assert timed(1.0, 0.9) == 2
+    assert timed(0.96, 1.0) == 2  # one thread 4% faster: within the margin, no switch
+    assert timed(0.94, 1.0) == 1  # 6% faster: taken
+    assert timed(1.0, 0.97) == 1  # and now two threads must beat it by 5% in turn
+    assert timed(1.0, 0.9) == 2
+
+
+def test_two_threads_are_offered_only_where_they_give_the_same_numbers(monkeypatch):
+    assert threads.bit_identical_across_threads((1, 1))  # a count against itself
+    monkeypatch.setattr(threads, "bit_identical_across_threads", lambda counts: False)
+    chooser = ThreadChooser(AUTO, cores=2)
+    assert chooser.options == [1] and "different numbers" in chooser.note
+    monkeypatch.setattr(threads, "bit_identical_across_threads", lambda counts: True)
+    assert ThreadChooser(AUTO, cores=2).options == [1, 2]
+    assert ThreadChooser(AUTO, cores=2).note == ""
+
+
+def test_the_kernel_check_sees_a_difference_between_counts(monkeypatch):
+    """bit_identical_across_threads compares what each count computed: a count whose
+    kernels round differently (simulated) is found."""
+    calls = iter([b"a", b"b"])
+    monkeypatch.setattr(threads, "_update_kernels", lambda: next(calls))
+    threads.bit_identical_across_threads.cache_clear()
+    try:
+        assert not threads.bit_identical_across_threads((1, 2))
+    finally:
+        threads.bit_identical_across_threads.cache_clear()
 
 
 def test_update_sets_the_count_and_puts_it_back():
@@ -87,7 +127,7 @@ def test_halfcheetah_updates_are_the_same_bit_for_bit_at_any_thread_count():
     finally:
         torch.set_num_threads(before)
     assert hashes[0] == hashes[1]
-    assert used == ({"1": 2, "2": 2} if ThreadChooser(AUTO).most == 2 else {"1": 4})
+    assert used == ({"1": 2, "2": 2} if ThreadChooser(AUTO).max_threads == 2 else {"1": 4})
 
 
 def test_a_sweep_job_gets_one_thread_unless_its_settings_say(tmp_path):
@@ -109,3 +149,12 @@ def test_a_sweep_job_gets_one_thread_unless_its_settings_say(tmp_path):
             assert result["updates_by_torch_threads"] == {str(want): 1}
     finally:
         torch.set_num_threads(before)
+
+
+def test_torch_threads_takes_a_count_or_auto():
+    assert settings_for("ppo", env="HalfCheetah-v5").torch_threads == AUTO
+    assert settings_for("ppo", torch_threads=2).torch_threads == 2
+    with pytest.raises(ValueError, match="setting 'torch_threads': input should be greater"):
+        settings_for("ppo", torch_threads=0)
+    with pytest.raises((TypeError, ValueError), match="'torch_threads'"):
+        settings_for("ppo", torch_threads="two")

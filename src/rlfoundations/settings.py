@@ -133,12 +133,12 @@ class TrainSettings:
     """Also log to RUN_DIR/tensorboard (needs the tensorboard extra)."""
     quiet: bool = False
     """No progress bar."""
-    torch_threads: NonNegativeInt = 1
-    """torch intra-op threads for the updates. One is fastest for small networks. 0: one or
-    two, whichever this run's own updates take less time with, checked again as it goes
-    (rlfoundations.threads; the numbers are the same bit for bit). The HalfCheetah-v5 preset
-    takes 0: on two idle cores its 256-256 update costs a quarter less. A sweep gives each
-    job one unless its settings say otherwise."""
+    torch_threads: Count | Literal["auto"] = 1
+    """torch intra-op threads for the updates. One is fastest for small networks. auto: one
+    or two, whichever this run's own updates take less time with, checked again as it goes
+    (rlfoundations.threads; two only where they give the same numbers bit for bit). The
+    HalfCheetah-v5 preset takes auto, for its 256-256 networks. A sweep gives each job one
+    unless its settings say otherwise."""
     lean_env: bool = True
     """Hopper-v5 and Walker2d-v5 step through rlfoundations.envs.lean (training and
     evaluation): the same MDP bit for bit as Gymnasium's, with less Python per step; off:
@@ -316,7 +316,9 @@ def validate(cls: type[S], values: dict[str, Any], where: str = "settings",
 def _one_line(exc, where: str) -> Exception:
     """pydantic's first error as ``where: setting NAME: what (got VALUE)``."""
     err = exc.errors()[0]
-    name = ".".join(str(p) for p in err["loc"]) or "?"
+    # a union's branch tags ("constrained-int", "literal['auto']") are not part of the name
+    name = ".".join(str(p) for p in err["loc"]
+                    if isinstance(p, int) or str(p).isidentifier()) or "?"
     msg = err["msg"][:1].lower() + err["msg"][1:]
     message = f"{where}: setting {name!r}: {msg} (got {err.get('input')!r})"
     wrong_type = err["type"].endswith("_type") or err["type"] == "none_required"

@@ -117,7 +117,7 @@ class Trainer:
         s = self.s = check(settings)
         algo = self.algo_name = s.algo
         self.threads = ThreadChooser(s.torch_threads)
-        torch.set_num_threads(self.threads.outside)
+        torch.set_num_threads(self.threads.between_updates)
         torch.manual_seed(s.seed)
         self.target = target_for(s.env, s.target)
         self.run_dir = self._prepare_run_dir(resume)
@@ -263,7 +263,7 @@ class Trainer:
         last_flush = last_checkpoint = time.perf_counter()
         interrupted = False
         progress = _Progress(f"{self.algo_name} {s.env}", agent.budget()[0], quiet=s.quiet)
-        cpu_clock = time.thread_time if self.threads.most == 1 else time.process_time
+        cpu_clock = time.thread_time if self.threads.max_threads == 1 else time.process_time
         try:
             if self._last_good is None:
                 self._checkpoint()  # the initial state: a good model to fall back to
@@ -356,6 +356,8 @@ class Trainer:
             "final_eval_mean": st.last_eval[0], "final_eval_std": st.last_eval[1],
             "updates_by_torch_threads": dict(sorted(st.updates_by_torch_threads.items())),
         }
+        if self.threads.note:
+            summary["torch_threads_note"] = self.threads.note
         if interrupted:
             summary["interrupted"] = True
         if error is not None:
