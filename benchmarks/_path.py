@@ -1,7 +1,7 @@
 """Import first in a benchmark that runs MuJoCo: moves this folder to the end of sys.path.
 
 Python puts a script's folder first on sys.path, and this folder holds ``mujoco.py`` (the
-name issue 8 gives the benchmark), which would then shadow the ``mujoco`` package that
+name the benchmark has always had), which would then shadow the ``mujoco`` package that
 Gymnasium imports. At the end of the path the folder's helpers (``_common``) still import,
 and ``import mujoco`` finds the package.
 """

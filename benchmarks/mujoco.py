@@ -1,4 +1,4 @@
-"""PPO on MuJoCo robots: ours against Stable-Baselines3 with the RL Zoo's settings (issue 8).
+"""PPO on MuJoCo robots: ours against Stable-Baselines3 with the RL Zoo's settings.
 
     python benchmarks/mujoco.py throughput [--envs Hopper-v5 HalfCheetah-v5] [--seeds 0 1]
                                            [--steps 100000]

@@ -1,4 +1,4 @@
-"""Env steps per second of Gymnasium's MuJoCo v5 robots under each vector env (issue 8).
+"""Env steps per second of Gymnasium's MuJoCo v5 robots under each vector env.
 
     python benchmarks/mujoco_envs.py [--envs Hopper-v5 ...] [--num-envs 1 2 4 8]
                                      [--repeats 5] [--seconds 0.3]

@@ -1,4 +1,4 @@
-"""The one-env fast paths against their references, side by side (issue 8): CPU us per step.
+"""The one-env fast paths against their references, side by side: CPU us per step.
 
     python benchmarks/one_env_paths.py [--repeats 8]
 

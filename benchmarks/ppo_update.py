@@ -1,4 +1,4 @@
-"""Where a Zoo-size PPO update spends its time, and what makes it faster (issue 8).
+"""Where a Zoo-size PPO update spends its time, and what makes it faster.
 
     python benchmarks/ppo_update.py [--repeats 7] [--updates 1] [--no-sb3] [--no-compile]
                                     [--denormals 10] [--train-updates 4] [--clock cpu|wall]

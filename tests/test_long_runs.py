@@ -1,4 +1,4 @@
-"""Long runs that survive (issue 9, items 1, 2 and 6): checkpoints and resume, divergence
+"""Long runs that survive: checkpoints and resume, divergence
 caught, run directories never silently reused, the save order, TensorBoard."""
 
 from __future__ import annotations

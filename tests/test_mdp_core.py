@@ -1,4 +1,4 @@
-"""The readable tabular core (issue 7): the textbook loop as the oracle of the fast solver,
+"""The readable tabular core: the textbook loop as the oracle of the fast solver,
 one stopping rule, the public scipy fallback, and the snags of building MDPs from arrays."""
 
 from __future__ import annotations

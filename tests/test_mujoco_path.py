@@ -1,4 +1,4 @@
-"""Robot control on the one path (issue 8, in part): MuJoCo presets run; observation
+"""Robot control on the one path: MuJoCo presets run; observation
 normalization is frozen at evaluation, saved with the model and used wherever the policy
 acts; reward scaling leaves logged returns raw."""
 

@@ -1,4 +1,4 @@
-"""The one on-policy path (issue 7): the lesson's REINFORCE pinned, the fast paths against
+"""The one on-policy path: the lesson's REINFORCE pinned, the fast paths against
 their references, PPO's options by their behaviour, and the empty-batch guard."""
 
 from __future__ import annotations

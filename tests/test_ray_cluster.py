@@ -1,4 +1,4 @@
-"""Issue 9, item 4: against a real local Ray cluster whose head was started from another
+"""Against a real local Ray cluster whose head was started from another
 folder than the driver's, every run lands under the driver's --out."""
 
 from __future__ import annotations

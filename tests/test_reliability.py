@@ -1,4 +1,4 @@
-"""Issue 9, items 3 to 5: the audit's faults, each a test (docs/reliability.md lists them).
+"""Faults a hostile but fair user finds, each a test (docs/reliability.md lists them).
 
 The faulty envs live in tests/faulty_envs.py, registered on import, so spawned workers find
 them by id ("tests.faulty_envs:Raising-v0")."""
