@@ -39,17 +39,20 @@ LESSON_SOLVES_AT = {"AVX512": [16441, 16556, 20835, 16445, 29106],  # Intel Xeon
                     "AVX2": [36884, 16675, 20835, 20553, 20497]}   # AMD EPYC, 2026-12-17
 
 
-def test_lessons_reinforce_solves_at_the_same_env_steps_as_before_the_refactor():
+# One seed in `make test` (the quickest to solve on both kinds), all five in `make test-slow`.
+@pytest.mark.parametrize("seed", [pytest.param(seed, marks=() if seed == 1 else pytest.mark.slow)
+                                  for seed in range(5)])
+def test_lessons_reinforce_solves_at_the_same_env_steps_as_before_the_refactor(seed):
     """The lesson's settings (1 env, 1 episode per update), default evaluation every 4096
     steps: seeds 0-4 solve at exactly the pinned env steps of this CPU kind (any other
-    kind: all five solve within the lesson's budget)."""
-    steps = [train("reinforce", seed=seed, stop_when_solved=True, save=False,
-                   quiet=True)["solved_at_env_steps"] for seed in range(5)]
+    kind: each solves within the lesson's budget)."""
+    steps = train("reinforce", seed=seed, stop_when_solved=True, save=False,
+                  quiet=True)["solved_at_env_steps"]
     pinned = LESSON_SOLVES_AT.get(torch.backends.cpu.get_cpu_capability())
     if pinned is not None:
-        assert steps == pinned
+        assert steps == pinned[seed]
     else:
-        assert all(s is not None for s in steps), steps
+        assert steps is not None
 
 
 def test_every_algorithm_satisfies_the_protocol_and_declares_its_budget():
