@@ -74,6 +74,9 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.inlinehilite
   - pymdownx.superfences
+  - pymdownx.snippets:    # docs/changelog.md includes the repository's CHANGELOG.md
+      base_path: ["."]
+      check_paths: true
 
 extra_css:
   - stylesheets/extra.css
@@ -106,6 +109,8 @@ nav:
   - Results:
       - Experiments: experiments.md
       - Benchmarks: benchmarks.md
+      - Reliability: reliability.md
+      - Changelog: changelog.md
   # The API reference: one page per module group, each a mkdocstrings directive in docs/api/.
   - API reference:
       - api/index.md
