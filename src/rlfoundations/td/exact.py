@@ -60,7 +60,7 @@ def soft_value_iteration(mdp: TabularMDP, tau: float, tol: float = 1e-10,
         Q = np.where(mdp.action_mask, Q, -np.inf)
         m = Q.max(1, keepdims=True)
         m = np.where(np.isfinite(m), m, 0.0)
-        V_new = m[:, 0] + tau * np.log(np.exp(Q - m).sum(1))
+        V_new = m[:, 0] + tau * np.log(np.exp((Q - m) / tau).sum(1))
         V_new[ends] = 0.0
         if np.max(np.abs(V_new - V)) <= tol:
             V = V_new
