@@ -131,17 +131,23 @@ class _Behaviour:
                 + eps * avail / avail.sum(1, keepdims=True))
 
     def act(self, q: np.ndarray, avail: np.ndarray, k: np.ndarray) -> np.ndarray:
-        """a ~ pi(.|s) for rows q (R, A)."""
-        if self.s.behaviour == "epsilon-greedy":  # without building the probabilities
-            qm = np.where(avail, q, -np.inf)
-            best = qm == qm.max(1, keepdims=True)
-            greedy = (self.rng.random(q.shape) * best).argmax(1)  # ties at random
-            anyone = (self.rng.random(q.shape) * avail).argmax(1)
-            explore = self.rng.random(len(q)) < self.s.epsilon(k)
-            return np.where(explore, anyone, greedy)
-        cdf = np.cumsum(self.probs(q, avail, k), axis=1)
-        u = self.rng.random(len(q))[:, None] * cdf[:, -1:]
-        return np.minimum((cdf <= u).sum(1), q.shape[1] - 1)
+        """a ~ pi(.|s) for rows q (R, A); unavailable actions hold -inf in q."""
+        if self.s.behaviour == "softmax":
+            cdf = np.cumsum(self.probs(q, avail, k), axis=1)
+            u = self.rng.random(len(q))[:, None] * cdf[:, -1:]
+            return np.minimum((cdf <= u).sum(1), q.shape[1] - 1)
+        # epsilon-greedy, drawing only what is needed: argmax, a random maximizer where
+        # several tie, a random available action where the run explores
+        a = q.argmax(1)
+        best = q == q[np.arange(len(q)), a][:, None]
+        ties = np.flatnonzero(best.sum(1) > 1)
+        if len(ties):
+            a[ties] = (self.rng.random((len(ties), q.shape[1])) * best[ties]).argmax(1)
+        explore = np.flatnonzero(self.rng.random(len(q)) < self.s.epsilon(k))
+        if len(explore):
+            a[explore] = (self.rng.random((len(explore), q.shape[1]))
+                          * avail[explore]).argmax(1)
+        return a
 
 
 def learn_q(mdp: TabularMDP, settings: ControlSettings | None = None,
@@ -179,6 +185,8 @@ class _Control:
         every = s.eval_every or E
         self.eval_at = np.unique(np.append(np.arange(every, E + 1, every), E))
         self.greedy_value = np.full((N, len(self.eval_at)), np.nan)
+        self.is_eval = np.zeros(E + 1, dtype=bool)
+        self.is_eval[self.eval_at] = True
         start = mdp.initial * ~self.sampler.ends
         self.start = start / start.sum()
         self.start_actions = np.zeros((N, E, A), dtype=np.int64)
@@ -262,9 +270,8 @@ class _Control:
         Q[n, st, at] += alpha * (target[live] - Q[n, st, at])
 
     def _count_start(self, state, a, live) -> None:
-        at_start = live & self._is_start[state] & (self.sampler.steps == 0)
-        runs = self.runs[at_start]
-        self.start_actions[runs, self.episode[runs], a[at_start]] += 1
+        runs = np.flatnonzero((self.sampler.steps == 0) & live)
+        self.start_actions[runs, self.episode[runs], a[runs]] += 1
 
     def _end_episodes(self, done: np.ndarray, live: np.ndarray) -> None:
         ended = done & live
@@ -285,7 +292,7 @@ class _Control:
         """The exact value of the greedy policy of the runs that just reached an evaluation
         episode count."""
         k = self.episode[runs]
-        hit = np.isin(k, self.eval_at)
+        hit = self.is_eval[k]
         if hit.any():
             r = runs[hit]
             col = np.searchsorted(self.eval_at, k[hit])

@@ -77,6 +77,8 @@ class Sampler:
         # every row's cumulative probabilities, offset by the row index: one sorted array, so
         # a draw for row k is a search of k + u in it
         self._cum = rows + within
+        # every row one next state with probability 1 (a deterministic MDP): no search
+        self._deterministic = bool((np.diff(P.indptr) == 1).all() and full.all())
         self.ends = mdp.terminal | mdp.absorbing
         start = np.where(self.ends, 0.0, mdp.initial)
         self._start_cdf = np.cumsum(start / start.sum())
@@ -100,12 +102,20 @@ class Sampler:
         s = self.state
         mdp = self.mdp
         row = s * mdp.A + actions
+        if self._deterministic:
+            return self._finish(s, actions, self._indices[row].astype(np.int64),
+                                np.zeros(self.runs, dtype=bool))
         # u < 1 - 1e-9: row + u must stay below row + 1 in floating point for S*A < 4e6
         u = np.minimum(self.rng.random(self.runs), 1.0 - 1e-9)
         idx = np.searchsorted(self._cum, row + u, side="right")
         leaked = idx >= self._indptr[row + 1]  # the row's missing mass: the episode ends
         nxt = self._indices[np.minimum(idx, len(self._indices) - 1)].astype(np.int64)
         nxt = np.where(leaked, s, nxt)
+        return self._finish(s, actions, nxt, leaked)
+
+    def _finish(self, s: np.ndarray, actions: np.ndarray, nxt: np.ndarray,
+                leaked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        mdp = self.mdp
         reward = mdp.R[s, actions]
         if self.reward_std is not None:
             reward = reward + self.reward_std[s, actions] * self.rng.standard_normal(self.runs)
