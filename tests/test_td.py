@@ -218,3 +218,36 @@ def test_n_step_sarsa_with_n_1_is_sarsa():
     a = learn_q(cliff, algo="sarsa", runs=10, episodes=20, alpha=0.5)
     b = learn_q(cliff, algo="n-step-sarsa", n=1, runs=10, episodes=20, alpha=0.5)
     assert np.array_equal(a.Q, b.Q) and np.array_equal(a.returns, b.returns)
+
+
+# ------------------------------------------------------------------ the command line
+def test_rlf_td_prints_the_figures_and_writes_the_curves(tmp_path, capsys):
+    import json
+
+    from rlfoundations.cli import main
+
+    out = tmp_path / "td"
+    assert main(["td", "q-learning", "--env", "cliffwalking", "--gamma", "1", "--runs", "20",
+                 "--episodes", "60", "--alpha", "0.5", "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["v_star_at_start"] == -13.0
+    assert summary["online_return_ci"][0] <= summary["online_return_last_10pct"]
+    lines = (out / "curves.csv").read_text().splitlines()
+    assert lines[0] == "episode,online_return,q_error_inf" and len(lines) == 61
+    assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["td", "td0", "--env", "FrozenLake-v1", "--runs", "5", "--episodes", "3"]) == 0
+    assert "rms error" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--runs", "0"], "runs must be >= 1"),
+    (["--epsilon", "cubic"], "schedule 'cubic'"),
+    (["--env", "nowhere"], "unknown MDP 'nowhere'"),
+    (["--omega", "0.3"], "omega must be in (0.5, 1]"),
+])
+def test_rlf_td_bad_input_is_one_line(argv, words, capsys):
+    from rlfoundations.cli import main
+
+    assert main(["td", "sarsa", "--episodes", "2", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rlf: error: ") and words in err and "\n" not in err

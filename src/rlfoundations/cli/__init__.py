@@ -24,7 +24,7 @@ import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 
-from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, rlhf, train
+from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, rlhf, td, train
 
 Command = Callable[[list[str], str], int]
 
@@ -43,6 +43,8 @@ COMMANDS: dict[tuple[str, ...], tuple[Command, str]] = {
     ("experiment", "gradient-variance"): (
         experiment.gradient_main, "measure the variance of policy-gradient estimators"),
     ("sweep",): (experiment.sweep_main, "a grid of settings x seeds, local or on Ray"),
+    ("td",): (td.main, "tabular TD learning (SARSA, Q-learning, TD(lambda), ...) against "
+                       "the exact answers"),
     ("rlhf",): (rlhf.main, "exercise 4: RLHF in miniature, end to end"),
     ("rlhf", "sweep"): (rlhf.sweep_main,
                         "exercise 4: the beta sweep (reward-model over-optimization)"),

@@ -95,8 +95,8 @@ def predict_v(mdp: TabularMDP, policy: np.ndarray, algo: PredictionAlgo = "td0",
     alpha = np.broadcast_to(np.asarray(alpha, dtype=np.float64), (runs,))
     if not (np.isfinite(alpha).all() and (alpha > 0).all()):
         raise ValueError(f"alpha must be > 0, got {alpha.min()}")
-    if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
+    if n < 1 or episodes < 1:
+        raise ValueError(f"n and episodes must be >= 1, got n={n}, episodes={episodes}")
     if not 0.0 <= lam <= 1.0:
         raise ValueError(f"lambda must be in [0, 1], got {lam}")
     if traces not in ("accumulating", "replacing"):
