@@ -73,8 +73,8 @@ def test_eval_and_gif_of_a_normalized_mujoco_run(tmp_path, capsys):
     assert main(["eval", str(run), "--episodes", "2", "--gif", str(gif)]) == 0
     assert gif.read_bytes()[:6] == b"GIF89a"
     policy, _ = load_policy(run)
-    _, ret = record_gif(policy, "InvertedPendulum-v5", tmp_path / "b.gif", max_frames=20)
-    assert ret > 0
+    gif = record_gif(policy, "InvertedPendulum-v5", tmp_path / "b.gif", max_frames=20)
+    assert gif.episode_return > 0
 
 
 def test_lessons_gaussian_reinforce_solves_inverted_pendulum_from_its_preset():

@@ -27,11 +27,11 @@ def main(argv: list[str], prog: str) -> int:
     if summary.get("interrupted"):
         console.print(f"interrupted; what was done is in {run}")
         return 130
-    gif, total = record_gif(trainer.agent.policy, "CartPole-v1", run / "episode.gif", seed=1)
+    gif = record_gif(trainer.agent.policy, "CartPole-v1", run / "episode.gif", seed=1)
     verdict = "solved" if summary["solved"] else "not solved"
     console.print(f"{verdict} after {summary['env_steps']:,} env steps, "
                   f"{summary['train_wall_s']:.1f} s of training")
     console.print(f"learning curve: {run / 'learning_curve.png'}")
-    console.print(f"episode GIF:    {gif} (return {total:.0f})")
+    console.print(f"episode GIF:    {gif.path} (return {gif.episode_return:.0f})")
     console.print(f"evaluate again: rlf eval {run} --episodes 100")
     return 0 if summary["solved"] else 1

@@ -1,14 +1,18 @@
-"""``rlf eval RUN_DIR [--episodes 20] [--gif out.gif]``."""
+"""``rlf eval RUN_DIR [--episodes 20] [--gif out.gif [--gif-size W H]]``."""
 
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from typing import Annotated
 
 import tyro
+from annotated_types import Ge, Le
 
 from rlfoundations.settings import Count, Seed, check
+
+Pixels = Annotated[int, Ge(16), Le(4096)]
 
 
 @dataclass
@@ -22,7 +26,11 @@ class EvalSettings:
     seed: Seed = 12345
     """Seed of the evaluation envs."""
     gif: str | None = None
-    """Also record one episode as an animated GIF at this path."""
+    """Also record one episode as an animated GIF at this path, at the episode's real speed
+    (the camera follows a robot)."""
+    gif_size: tuple[Pixels, Pixels] | None = None
+    """Width and height of the GIF in pixels (None: the env's own render size, 480 480 for
+    the MuJoCo robots, 600 400 for CartPole)."""
     json: bool = False
     """Print one JSON object instead of a sentence."""
 
@@ -39,8 +47,12 @@ def main(argv: list[str], prog: str) -> int:
               "std": float(returns.std()), "min": float(returns.min()),
               "max": float(returns.max())}
     if s.gif:
-        path, total = record_gif(policy, config["env"], s.gif, seed=s.seed)
+        gif = record_gif(policy, config["env"], s.gif, seed=s.seed, size=s.gif_size)
+        path, total = gif.path, gif.episode_return
         result |= {"gif": str(path), "gif_return": total}
+        width, height = gif.size
+        print(f"wrote {path}: {gif.frames} frames, {width}x{height}, in {gif.seconds:.1f} s",
+              file=sys.stderr)
     if s.json:
         print(json.dumps(result))
     else:
