@@ -2,6 +2,7 @@ import csv
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import pytest
 from rlfoundations.cli import main
 from rlfoundations.evaluate import load_policy
 from rlfoundations.runs import read_json, read_progress
+from rlfoundations.settings import ALGORITHM_SETTINGS, PPOSettings, make_settings
 from tests.conftest import sigint_default
 
 SUMMARY_KEYS = {"algo", "env", "seed", "episodes", "env_steps", "train_wall_s", "train_cpu_s",
@@ -91,16 +93,78 @@ def test_eval_and_gif_and_plot(tmp_path, capsys):
     assert main(["train", "reinforce", "--episodes", "3", "--quiet", "--run-dir", str(run),
                  "--eval-episodes", "2"]) == 0
     capsys.readouterr()
+    code, out, err = run_cli(capsys, "eval", str(run), "--episodes", "3", "--json")
+    assert code == 0 and err == ""  # without --gif: the evaluation alone
+    assert set(json.loads(out)) == {"env", "episodes", "mean", "std", "min", "max"}
     gif = tmp_path / "ep.gif"
-    code, out, _ = run_cli(capsys, "eval", str(run), "--episodes", "3", "--gif", str(gif),
-                           "--json")
+    code, out, err = run_cli(capsys, "eval", str(run), "--episodes", "3", "--gif", str(gif),
+                             "--gif-size", "64", "48", "--json")
     assert code == 0
     result = json.loads(out)
     assert result["episodes"] == 3 and result["min"] <= result["mean"] <= result["max"]
     assert gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+    said = re.fullmatch(r"wrote (.+): (\d+) frames, 64x48, in \d+\.\d s\n", err)
+    assert said and said[1] == str(gif), err
+    import imageio.v3 as iio
+
+    video = iio.imread(gif, index=None)
+    assert video.shape[1:3] == (48, 64) and 1 <= len(video) <= int(said[2])
     png = tmp_path / "curves.png"
     code, out, _ = run_cli(capsys, "plot", str(run), str(run), "-o", str(png), "--window", "2")
     assert code == 0 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_eval_gif_size_is_checked(tmp_path, capsys):
+    code, _, err = run_cli(capsys, "eval", str(tmp_path), "--gif", "x.gif", "--gif-size",
+                           "8", "48")
+    assert code == 2 and "gif_size" in err and err.count("\n") == 1
+
+
+def _help(capsys, *args) -> str:
+    with pytest.raises(SystemExit) as exc:
+        main(["train", *args, "--help"])
+    assert exc.value.code in (0, None)
+    return capsys.readouterr().out
+
+
+def _option_default(help_text: str, option: str) -> str:
+    """The "(default: ...)" that --help shows for ``option`` (tyro's box, wrapped lines)."""
+    flat = " ".join(" ".join(line.strip(" │|").split()) for line in help_text.splitlines())
+    start = flat.index(f"{option} ") + len(option)
+    nxt = re.search(r" --[a-z]", flat[start:])
+    segment = flat[start: start + nxt.start()] if nxt else flat[start:]
+    return re.findall(r"\(default: ([^)]*)\)", segment)[-1]
+
+
+@pytest.mark.parametrize("args, env, source", [
+    (("--env", "Hopper-v5"), "Hopper-v5", "the built-in ppo preset for Hopper-v5"),
+    ((), "CartPole-v1", "the built-in ppo preset for CartPole-v1"),
+    (("--env", "Hopper-v5", "--preset", "none"), None, "the PPOSettings defaults"),
+])
+def test_train_help_shows_the_values_the_command_runs_with(capsys, args, env, source):
+    """``rlf train ppo --env Hopper-v5 --help``: the Hopper preset's values as defaults;
+    without --env, those of the default env's (CartPole's) preset; with --preset none, the
+    settings class's own."""
+    text = _help(capsys, "ppo", *args)
+    expected = (make_settings(PPOSettings, env=env) if env else
+                make_settings(PPOSettings, env="Hopper-v5", preset="none"))
+    assert float(_option_default(text, "--lr")) == expected.lr
+    hidden = _option_default(text, "--hidden")
+    assert (None if hidden == "None" else tuple(map(int, hidden.split()))) == expected.hidden
+    assert int(_option_default(text, "--n-steps")) == expected.n_steps
+    assert int(_option_default(text, "--num-envs")) == expected.num_envs
+    assert source in " ".join(text.split())
+    assert _option_default(text, "--env") == (env or "Hopper-v5")
+
+
+def test_the_cli_lists_the_registered_algorithms(capsys):
+    assert main(["--help"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if "rlf train" in x)
+    assert line.endswith("rlf train " + "|".join(ALGORITHM_SETTINGS))
+    assert main(["train", "--help"]) == 0
+    usage = capsys.readouterr().out
+    listed = [x.split()[0] for x in usage.split("\n\n", 1)[1].splitlines() if x.strip()]
+    assert listed == list(ALGORITHM_SETTINGS)
 
 
 def test_eval_missing_run_dir(tmp_path, capsys):

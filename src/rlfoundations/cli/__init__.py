@@ -25,6 +25,7 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 
 from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, rlhf, train
+from rlfoundations.settings import ALGORITHM_SETTINGS
 
 Command = Callable[[list[str], str], int]
 
@@ -33,7 +34,8 @@ COMMANDS: dict[tuple[str, ...], tuple[Command, str]] = {
     ("mdp", "list"): (mdp.list_main, "list the built-in tabular MDPs"),
     ("mdp", "solve"): (mdp.solve_main,
                        "solve or evaluate a tabular MDP (built-in name or JSON file)"),
-    ("train",): (train.main, "train an on-policy algorithm: rlf train reinforce|a2c|ppo"),
+    ("train",): (train.main,
+                 f"train an on-policy algorithm: rlf train {'|'.join(ALGORITHM_SETTINGS)}"),
     ("eval",): (evaluate.main, "evaluate a saved run (and record a GIF)"),
     ("plot",): (plot.main, "overlay the learning curves of runs"),
     ("demo",): (demo.main, "the main job: train CartPole until solved"),

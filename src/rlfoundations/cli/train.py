@@ -1,5 +1,7 @@
 """``rlf train ALGO [OPTIONS]``: the options are the fields of the algorithm's settings class
-(``rlfoundations.settings``), with the env's preset as their defaults."""
+(``rlfoundations.settings``), with the env's preset as their defaults: ``rlf train ppo --env
+Hopper-v5 --help`` shows the values that command runs with (the Hopper preset's), and says
+where they come from."""
 
 from __future__ import annotations
 
@@ -10,7 +12,13 @@ from dataclasses import dataclass
 
 import tyro
 
-from rlfoundations.settings import ALGORITHM_SETTINGS, make_settings, settings_class
+from rlfoundations.settings import (
+    ALGORITHM_SETTINGS,
+    TrainSettings,
+    builtin_presets,
+    make_settings,
+    settings_class,
+)
 
 HELP = ("-h", "--help")
 EXIT_DIVERGED = 3
@@ -59,12 +67,28 @@ def main(argv: list[str], prog: str) -> int:
                         return_unknown_args=True)
     defaults = make_settings(cls, **{k: v for k, v in dataclasses.asdict(where).items()
                                      if v is not None})
-    settings = tyro.cli(cls, args=argv, prog=prog, default=defaults,
-                        description=(cls.__doc__ or "").strip())
+    description = f"{(cls.__doc__ or '').strip()}\n\n{defaults_source(cls, where)}"
+    settings = tyro.cli(cls, args=argv, prog=prog, default=defaults, description=description)
     from rlfoundations.trainer import Trainer
 
     trainer = Trainer(settings)  # checks every setting first
     return _report(trainer.run(), trainer.run_dir)
+
+
+def defaults_source(cls: type[TrainSettings], where: _Where) -> str:
+    """The sentence of ``--help`` that says where the defaults it shows come from."""
+    builtin = builtin_presets(cls.algo)
+    if where.preset is None and where.env in builtin:
+        what = f"the built-in {cls.algo} preset for {where.env}"
+    elif where.preset is None:
+        what = f"the {cls.__name__} defaults ({where.env} has no built-in {cls.algo} preset)"
+    elif where.preset == "none":
+        what = f"the {cls.__name__} defaults (--preset none)"
+    elif where.preset in builtin:
+        what = f"the built-in {cls.algo} preset {where.preset}"
+    else:
+        what = f"those of the preset file {where.preset}"
+    return f"The defaults shown are the values this command runs with: {what}."
 
 
 def _report(summary: dict, run_dir) -> int:
