@@ -6,6 +6,7 @@ from __future__ import annotations
 import imageio.v3 as iio
 import numpy as np
 import pytest
+from PIL import Image, ImageSequence
 
 pytest.importorskip("mujoco")
 
@@ -103,19 +104,22 @@ def _policy(env_id: str):
 
 
 @pytest.mark.parametrize("env_id, size, stride", [("CartPole-v1", (60, 40), 2),
-                                                  ("Hopper-v5", (64, 48), 4)])
+                                                  ("Hopper-v5", (64, 48), 5)])
 def test_only_the_kept_frames_are_rendered(env_id, size, stride, tmp_path, monkeypatch):
     """One render per GIF frame: the reset state, every stride-th step (the GIF plays at the
-    env's speed at about 30 frames/s: CartPole's 50 steps/s keep every 2nd, Hopper's 125
-    every 4th) and the last step; not one per step."""
+    env's speed at about 25 frames/s: CartPole's 50 steps/s keep every 2nd, Hopper's 125
+    every 5th) and the last step; not one per step."""
     calls = _spy_on_render(monkeypatch)
     rec = record_gif(_policy(env_id), env_id, tmp_path / "a.gif", seed=0, max_frames=41,
                      size=size)
     assert rec.steps >= 2 * stride  # an episode long enough for the count to tell
     assert len(calls) == rec.frames == 1 + -(-rec.steps // stride) < rec.steps
-    video = iio.imread(rec.path, index=None)
-    assert rec.size == size and video.shape[1:3] == (size[1], size[0])
-    assert len(video) <= rec.frames  # GIF writers may merge identical neighbours
+    assert rec.size == size and iio.imread(rec.path, index=None).shape[1:3] == size[::-1]
+    # Each frame is shown for its stride steps of 1/50 s or 1/125 s: 40 ms, real time (the
+    # writer may merge identical neighbours into one frame, adding their durations).
+    with Image.open(rec.path) as gif:
+        durations = [frame.info["duration"] for frame in ImageSequence.Iterator(gif)]
+    assert len(durations) <= rec.frames and sum(durations) == 40 * rec.frames
 
 
 def test_gif_size_is_checked():

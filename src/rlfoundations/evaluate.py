@@ -51,10 +51,11 @@ def model_extras(policy: Policy) -> dict:
             norm.state_dict().items()}
 
 
-GIF_FPS = 30
+GIF_FPS = 25
 """Target frame rate of a GIF: the episode is shown at its real speed, one frame every
-``round(render_fps / GIF_FPS)`` env steps (Hopper's 125 steps/s: every 4th; CartPole's 50:
-every 2nd; HalfCheetah's 20: every step)."""
+``round(render_fps / GIF_FPS)`` env steps (Hopper's 125 steps/s: every 5th; CartPole's 50:
+every 2nd; HalfCheetah's 20: every step). 25 frames/s, 40 ms a frame, because a GIF counts
+time in hundredths of a second."""
 
 # Side of the shadow map MuJoCo renders for each frame (the robots' models ask for 4096).
 # Without a GPU, EGL renders in software and a map that size is a large part of each frame's
