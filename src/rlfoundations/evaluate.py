@@ -80,6 +80,7 @@ class Recording:
 
 
 def check_gif_size(size: tuple[int, int] | None) -> tuple[int, int] | None:
+    """``size`` as (width, height) ints, or None; a ValueError naming it when not one."""
     if size is None:
         return None
     if (not isinstance(size, (tuple, list)) or len(size) != 2

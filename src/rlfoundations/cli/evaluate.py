@@ -26,11 +26,9 @@ class EvalSettings:
     seed: Seed = 12345
     """Seed of the evaluation envs."""
     gif: str | None = None
-    """Also record one episode as an animated GIF at this path, at the episode's real speed
-    (the camera follows a robot)."""
+    """Also record one episode as a GIF at this path (real speed; the camera follows a robot)."""
     gif_size: tuple[Pixels, Pixels] | None = None
-    """Width and height of the GIF in pixels (None: the env's own render size, 480 480 for
-    the MuJoCo robots, 600 400 for CartPole)."""
+    """GIF width and height in pixels (None: the env's own, 480 480 for the MuJoCo robots)."""
     json: bool = False
     """Print one JSON object instead of a sentence."""
 
