@@ -10,12 +10,7 @@ Two halves that meet in the middle:
   (``rlfoundations.settings``) import no torch.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("rlfoundations")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0"
+from rlfoundations._version import __version__
 
 
 def train(algo="reinforce", **settings):

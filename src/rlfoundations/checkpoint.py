@@ -23,14 +23,62 @@ at the checkpoint are lost and the run continues statistically, not bit for bit,
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
+import numpy as np
 import torch
 
-from rlfoundations.runs import atomic_write
+from rlfoundations.runs import atomic_write, clean_json
+
+if TYPE_CHECKING:
+    from rlfoundations.algos.base import Algorithm
+    from rlfoundations.rollout import Collector
 
 CHECKPOINT_FILE = "checkpoint.safetensors"
+
+
+class Stateful(Protocol):
+    """A network (tensors) or a normalizer (numpy arrays): anything with a state dict."""
+
+    def state_dict(self) -> Mapping[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any], /) -> Any: ...
+
+
+def state_tensors(parts: Mapping[str, Stateful | None]) -> dict[str, torch.Tensor]:
+    """Every part's state dict in one flat dict, keys "<part>.<key>" ("policy.net.0.weight",
+    "obs_norm.mean"), as detached copies (numpy arrays become tensors); a part that is None
+    (no normalizer, say) is left out. :func:`load_state_tensors` reads it back; it is what
+    model.safetensors and the checkpoint's networks and normalizers hold."""
+    out: dict[str, torch.Tensor] = {}
+    for name, part in parts.items():
+        if part is None:
+            continue
+        for key, value in part.state_dict().items():
+            tensor = (value.detach().clone() if isinstance(value, torch.Tensor)
+                      else torch.from_numpy(np.array(value)))
+            out[f"{name}.{key}"] = tensor
+    return out
+
+
+def load_state_tensors(parts: Mapping[str, Stateful | None],
+                       tensors: Mapping[str, torch.Tensor]) -> None:
+    """Load what :func:`state_tensors` wrote into ``parts``: each one its "<part>." keys,
+    the prefix taken off (a network gets tensors, strictly; a normalizer numpy arrays). A
+    part whose keys do not fit raises its own error (torch's RuntimeError, KeyError,
+    ValueError); the caller names the file."""
+    for name, part in parts.items():
+        if part is None:
+            continue
+        prefix = f"{name}."
+        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        if isinstance(part, torch.nn.Module):
+            part.load_state_dict(state, strict=True)
+        else:
+            part.load_state_dict({k: v.numpy() for k, v in state.items()})
 
 
 def save(path: str | Path, tensors: dict[str, torch.Tensor], state: dict[str, Any]) -> None:
@@ -56,3 +104,54 @@ def load(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     except Exception as exc:  # a damaged file: safetensors raises its own error types
         raise ValueError(f"{path}: not a readable checkpoint ({exc})") from None
     return tensors, state
+
+
+@dataclass
+class RunRecord:
+    """The trainer's part of a checkpoint: its bookkeeping (JSON-able, the episode returns
+    apart), how many rows of progress.csv it covers, and torch's global RNG state."""
+
+    run: dict[str, Any]
+    returns: list[float]
+    progress_rows: int
+    torch_rng: torch.Tensor
+
+
+def save_run(path: str | Path, record: RunRecord, agent: Algorithm, collector: Collector,
+             eval_collector: Collector) -> None:
+    """Write the checkpoint of a run at a batch boundary: the algorithm's state, the
+    trainer's ``record``, and the RNG states of the training and evaluation envs."""
+    from rlfoundations.envs import rng_states
+
+    tensors, agent_state = agent.state_for_checkpoint()
+    tensors["rng.torch"] = record.torch_rng
+    tensors["returns"] = torch.tensor(record.returns, dtype=torch.float64)
+    state = {"agent": agent_state, "run": record.run, "progress_rows": record.progress_rows,
+             "envs": rng_states(collector.envs), "collector_seed": collector.seed,
+             "eval_envs": rng_states(eval_collector.envs),
+             "eval_seed": eval_collector.seed}
+    save(path, tensors, clean_json(state))
+
+
+def load_run(path: str | Path, agent: Algorithm, collector: Collector,
+             eval_collector: Collector) -> RunRecord:
+    """Restore a checkpoint written by :func:`save_run` into ``agent`` and the collectors'
+    envs; the trainer's record. A checkpoint that does not fit them (other networks, another
+    number of envs) is a ValueError that names the file."""
+    from rlfoundations.envs import rng_states, set_rng_states
+
+    path = Path(path)
+    tensors, state = load(path)
+    try:
+        if len(state["envs"]) != len(rng_states(collector.envs)):
+            raise ValueError(f"it was written for {len(state['envs'])} envs")
+        agent.load_checkpoint(tensors, state["agent"])
+    except (RuntimeError, KeyError, ValueError) as exc:
+        raise ValueError(f"{path} does not match the settings in config.json "
+                         f"({str(exc).splitlines()[0]})") from None
+    set_rng_states(collector.envs, state["envs"])
+    collector.seed = state["collector_seed"]
+    set_rng_states(eval_collector.envs, state["eval_envs"])
+    eval_collector.seed = state["eval_seed"]
+    return RunRecord(run=state["run"], returns=tensors["returns"].tolist(),
+                     progress_rows=state["progress_rows"], torch_rng=tensors["rng.torch"])

@@ -34,19 +34,8 @@ class Evaluator:
 def frozen_transform(policy: Policy):
     """The policy's observation normalization with its statistics frozen (evaluation must
     not move them), or None when it has none."""
-    norm = getattr(policy, "obs_normalizer", None)
+    norm = policy.obs_normalizer
     return None if norm is None else norm.normalize
-
-
-def model_extras(policy: Policy) -> dict:
-    """What model.safetensors stores beside the networks: "obs_norm.*" (mean, var, count)."""
-    import torch
-
-    norm = getattr(policy, "obs_normalizer", None)
-    if norm is None:
-        return {}
-    return {f"obs_norm.{k}": torch.from_numpy(np.asarray(v)) for k, v in
-            norm.state_dict().items()}
 
 
 def record_gif(policy: Policy, env_id: str, path: str | Path, seed: int = 0,
@@ -97,15 +86,14 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
     envs.close()
     tensors = load_modules(run_dir / MODEL_FILE, {"policy": policy})
     if config.get("normalize_obs"):
+        from rlfoundations.checkpoint import load_state_tensors
         from rlfoundations.normalization import ObservationNormalizer
 
-        stats = {k[len("obs_norm."):]: v.numpy() for k, v in tensors.items()
-                 if k.startswith("obs_norm.")}
-        if not stats:
+        if not any(k.startswith("obs_norm.") for k in tensors):
             raise ValueError(f"{run_dir / MODEL_FILE}: config.json says normalize_obs, but the "
                              "model file holds no obs_norm statistics")
         norm = ObservationNormalizer(policy.obs_dim, config.get("clip_obs", 10.0))
-        norm.load_state_dict(stats)
+        load_state_tensors({"obs_norm": norm}, tensors)
         policy.obs_normalizer = norm.eval()
     if not all(bool(torch.isfinite(p).all()) for p in policy.parameters()):
         raise ValueError(f"{run_dir / MODEL_FILE}: the policy has non-finite weights (NaN or "

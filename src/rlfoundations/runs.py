@@ -24,7 +24,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping
+
     import torch
+
+    from rlfoundations.checkpoint import Stateful
 
 MODEL_FILE = "model.safetensors"
 _UMASK = os.umask(0)
@@ -139,26 +143,27 @@ def _parse(v: str):
             return v
 
 
-def save_modules(path: str | Path, modules: dict[str, torch.nn.Module],
-                 extra: dict[str, torch.Tensor] | None = None) -> None:
-    """All parameters of ``modules`` in one safetensors file, keys "<module>.<param>", plus
-    ``extra`` tensors (e.g. "obs_norm.mean": the observation normalizer's statistics).
+def save_modules(path: str | Path, parts: Mapping[str, Stateful | None]) -> None:
+    """The state dicts of ``parts`` in one safetensors file, keys "<part>.<key>"
+    (``checkpoint.state_tensors``): networks ("policy.net.0.weight") and normalizers
+    ("obs_norm.mean": the observation statistics); a part that is None is left out.
 
     Shared tensors (a shared trunk) are stored under each name as separate copies.
     """
     from safetensors.torch import save as st_save  # here: the tabular side never needs torch
 
-    tensors = {f"{name}.{k}": v.detach().clone().contiguous()
-               for name, m in modules.items() for k, v in m.state_dict().items()}
-    tensors |= {k: v.detach().clone().contiguous() for k, v in (extra or {}).items()}
-    atomic_write(path, st_save(tensors))
+    from rlfoundations.checkpoint import state_tensors
+
+    atomic_write(path, st_save({k: v.contiguous() for k, v in state_tensors(parts).items()}))
 
 
 def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]
                  ) -> dict[str, torch.Tensor]:
-    """Load parameters saved by ``save_modules`` into ``modules`` (strict); returns every
-    tensor of the file (the extras too)."""
+    """Load the networks saved by ``save_modules`` into ``modules`` (strict); returns every
+    tensor of the file (the normalizers' too)."""
     from safetensors.torch import load as st_load
+
+    from rlfoundations.checkpoint import load_state_tensors
 
     path = Path(path)
     if not path.is_file():
@@ -168,10 +173,8 @@ def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]
     except Exception as exc:  # safetensors raises its own error type on a damaged file
         raise ValueError(f"{path}: not a readable safetensors file ({exc})") from None
     for name, m in modules.items():
-        prefix = f"{name}."
-        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
         try:
-            m.load_state_dict(state, strict=True)
+            load_state_tensors({name: m}, tensors)
         except RuntimeError as exc:
             first = str(exc).strip().splitlines()
             raise ValueError(f"{path}: the {name} parameters do not match the network that "

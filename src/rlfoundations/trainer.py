@@ -22,18 +22,21 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from rlfoundations import __version__, checkpoint
+from rlfoundations import checkpoint, reference
+from rlfoundations._version import __version__
 from rlfoundations.algos import ALGORITHMS, Algorithm
-from rlfoundations.checkpoint import CHECKPOINT_FILE
-from rlfoundations.envs import check_env_id, make_env, rng_states, set_rng_states
-from rlfoundations.evaluate import Evaluator, model_extras
-from rlfoundations.rollout import Collector
+from rlfoundations.checkpoint import CHECKPOINT_FILE, RunRecord, Stateful
+from rlfoundations.envs import check_env_id, make_env
+from rlfoundations.evaluate import Evaluator
+from rlfoundations.rollout import Batch, Collector
 from rlfoundations.runs import (
     MODEL_FILE,
     ProgressLog,
@@ -80,9 +83,9 @@ def versions() -> dict[str, str]:
             "python": sys.version.split()[0]}
 
 
-def default_run_dir(algo: str, s: TrainSettings) -> Path:
+def default_run_dir(algo: str, settings: TrainSettings) -> Path:
     """RUNS_ROOT/ALGO-ENV-sSEED-TIME, never an existing folder."""
-    return fresh_dir(s.runs_root, f"{algo}-{s.env}-s{s.seed}")
+    return fresh_dir(settings.runs_root, f"{algo}-{settings.env}-s{settings.seed}")
 
 
 RUN_FILES = ("config.json", "progress.csv", "summary.json", MODEL_FILE, CHECKPOINT_FILE,
@@ -106,52 +109,94 @@ class RunState:
     returns: list[float] = field(default_factory=list)
     updates_by_torch_threads: dict[str, int] = field(default_factory=dict)
 
+    def record(self, progress_rows: int, torch_rng: torch.Tensor) -> RunRecord:
+        """What a checkpoint keeps of the trainer."""
+        run = dataclasses.asdict(self)
+        return RunRecord(run=run, returns=run.pop("returns"), progress_rows=progress_rows,
+                         torch_rng=torch_rng)
+
+    @classmethod
+    def from_record(cls, record: RunRecord) -> RunState:
+        run = dict(record.run)
+        for key in ("solved_at", "last_eval"):  # JSON gave lists, and None for NaN
+            if run[key] is not None:
+                run[key] = tuple(float("nan") if x is None else x for x in run[key])
+        return cls(**run, returns=list(record.returns))
+
 
 class Trainer:
     """One run of the algorithm that ``settings`` belong to (their class names it).
 
-    ``resume=True`` continues the run in ``settings.run_dir`` from its checkpoint.
+    ``resume=True`` continues the run in ``settings.run_dir`` from its checkpoint. Building
+    a trainer checks the settings (and, to resume, the checkpoint) and writes nothing;
+    :meth:`run` writes the run directory. Neither leaves torch's thread count or its global
+    RNG changed: the run has its own, swapped in while it trains.
     """
 
     def __init__(self, settings: TrainSettings, resume: bool = False):
-        s = self.s = check(settings)
-        algo = self.algo_name = s.algo
-        self.threads = ThreadChooser(s.torch_threads)
-        torch.set_num_threads(self.threads.outside)
-        torch.manual_seed(s.seed)
-        self.target = target_for(s.env, s.target)
-        self.run_dir = self._prepare_run_dir(resume)
-        self.envs = make_env(s.env, s.num_envs, lean=s.lean_env)
-        rng = np.random.default_rng(s.seed)
-        self.agent: Algorithm = ALGORITHMS[algo](
-            s, self.envs.single_observation_space, self.envs.single_action_space, rng)
-        spec = check_env_id(s.env)
-        self.collector = Collector(self.envs, self.agent.actor, s.seed,
+        self.settings = check(settings)
+        self.algo_name = self.settings.algo
+        self.threads = ThreadChooser(self.settings.torch_threads)
+        self.target = target_for(self.settings.env, self.settings.target)
+        self._resumed = resume
+        self.run_dir, self._old_files = self._check_run_dir(resume)
+        self._tensorboard_class = (_tensorboard_class() if self.settings.tensorboard
+                                   and self.run_dir else None)
+        self.tensorboard: Any = None
+        self._torch_rng = torch.Generator().manual_seed(self.settings.seed).get_state()
+        with self._torch_globals():  # the networks' initialization draws from the run's RNG
+            self._build(resume)
+        self._started = False
+        self._last_flush = self._last_checkpoint = time.perf_counter()
+        self._cut = False
+
+    def _build(self, resume: bool) -> None:
+        """The envs, the algorithm, the collector, the evaluator and the log (restored from
+        the checkpoint with ``resume``)."""
+        settings = self.settings
+        self.envs = make_env(settings.env, settings.num_envs, lean=settings.lean_env)
+        rng = np.random.default_rng(settings.seed)
+        self.agent: Algorithm = ALGORITHMS[settings.algo](
+            settings, self.envs.single_observation_space, self.envs.single_action_space, rng)
+        spec = check_env_id(settings.env)
+        self.collector = Collector(self.envs, self.agent.actor, settings.seed,
                                    spec.max_episode_steps or 100_000,
-                                   transform=getattr(self.agent, "obs_normalizer", None))
-        self.evaluator = Evaluator(self.agent.policy, s.env, s.eval_episodes, s.seed + 10_000,
-                                   lean=s.lean_env)
+                                   transform=self.agent.obs_normalizer)
+        self.evaluator = Evaluator(self.agent.policy, settings.env, settings.eval_episodes,
+                                   settings.seed + 10_000, lean=settings.lean_env)
         columns = EPISODE_COLUMNS + ["update", *self.agent.metrics] + EVAL_COLUMNS
         self.log = ProgressLog(self.run_dir / "progress.csv" if self.run_dir else None, columns)
-        self.state = RunState(next_eval=s.eval_every or None)
+        self.state = RunState(next_eval=settings.eval_every or None)
         self._last_good: dict[str, torch.Tensor] | None = None
-        self._at_boundary = True
-        self.tensorboard = _tensorboard(self.run_dir) if s.tensorboard and self.run_dir else None
         if resume:
             self._restore()
-        elif self.run_dir is not None:
-            write_json(self.run_dir / "config.json",
-                       {"algo": algo, **dataclasses.asdict(s), "target": self.target,
-                        "versions": versions()})
+
+    @contextlib.contextmanager
+    def _torch_globals(self) -> Iterator[None]:
+        """Inside: torch's thread count and global RNG are the run's (the count outside
+        updates, the run's own stream); after, even after an exception, the caller's again,
+        the run's stream kept for the next time."""
+        threads, rng = torch.get_num_threads(), torch.get_rng_state()
+        torch.set_num_threads(self.threads.outside)
+        torch.set_rng_state(self._torch_rng)
+        try:
+            yield
+        finally:
+            self._torch_rng = torch.get_rng_state()
+            torch.set_rng_state(rng)
+            torch.set_num_threads(threads)
 
     # ------------------------------------------------------------------ run directory
-    def _prepare_run_dir(self, resume: bool) -> Path | None:
-        s = self.s
-        if not s.save:
+    def _check_run_dir(self, resume: bool) -> tuple[Path | None, list[str]]:
+        """The run directory and the files of an old run in it that :meth:`run` removes
+        (with overwrite); nothing is written yet."""
+        settings = self.settings
+        if not settings.save:
             if resume:
                 raise ValueError("resume needs save=True: the run directory is what resumes")
-            return None
-        run_dir = Path(s.run_dir) if s.run_dir else default_run_dir(s.algo, s)
+            return None, []
+        run_dir = (Path(settings.run_dir) if settings.run_dir
+                   else default_run_dir(settings.algo, settings))
         if run_dir.exists() and not run_dir.is_dir():
             raise NotADirectoryError(f"run directory {run_dir} is a file, not a directory")
         ours = [f for f in RUN_FILES if (run_dir / f).exists()]
@@ -159,96 +204,212 @@ class Trainer:
             if not (run_dir / CHECKPOINT_FILE).is_file():
                 raise FileNotFoundError(f"{run_dir / CHECKPOINT_FILE} not found: the run has "
                                         "no checkpoint to resume from")
-        elif ours and not s.overwrite:
+            return run_dir, []
+        if ours and not settings.overwrite:
             raise ValueError(f"run directory {run_dir} already holds a run; continue it with "
                              f"`rlf train --resume {run_dir}`, replace it with --overwrite, or "
                              "choose another --run-dir")
-        elif ours:  # overwrite: remove the old run's files (only ours), so runs never mix
-            for f in ours:
-                (run_dir / f).unlink()
-            if (run_dir / "tensorboard").is_dir():
-                shutil.rmtree(run_dir / "tensorboard")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        return run_dir
+        return run_dir, ours
+
+    def _open_run_dir(self) -> None:
+        """At the start of the run: the directory made, an old run's files removed (only
+        ours, so runs never mix; with overwrite), config.json written (a resumed run keeps
+        its own), TensorBoard's writer opened."""
+        if self.run_dir is None:
+            return
+        for name in self._old_files:
+            (self.run_dir / name).unlink(missing_ok=True)
+        if self._old_files and (self.run_dir / "tensorboard").is_dir():
+            shutil.rmtree(self.run_dir / "tensorboard")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if not self._resumed:
+            write_json(self.run_dir / "config.json",
+                       {"algo": self.algo_name, **dataclasses.asdict(self.settings),
+                        "target": self.target, "versions": versions()})
+        if self._tensorboard_class is not None:
+            self.tensorboard = self._tensorboard_class(str(self.run_dir / "tensorboard"))
 
     # ------------------------------------------------------------------ checkpoints
-    def _snapshot(self) -> dict[str, torch.Tensor]:
-        """The model as saved: the networks and the observation normalizer's statistics."""
-        tensors = {f"{name}.{k}": v.detach().clone() for name, m in self.agent.modules().items()
-                   for k, v in m.state_dict().items()}
-        return tensors | model_extras(self.agent.policy)
-
-    def _use_snapshot(self, snapshot: dict[str, torch.Tensor]) -> None:
-        for name, m in self.agent.modules().items():
-            prefix = f"{name}."
-            m.load_state_dict({k[len(prefix):]: v for k, v in snapshot.items()
-                               if k.startswith(prefix)})
-        norm = getattr(self.agent.policy, "obs_normalizer", None)
-        if norm is not None:
-            norm.load_state_dict({k[len("obs_norm."):]: v.numpy() for k, v in snapshot.items()
-                                  if k.startswith("obs_norm.")})
+    def _model(self) -> dict[str, Stateful | None]:
+        """The model as saved: the networks and the observation normalizer."""
+        return {**self.agent.modules(), "obs_norm": self.agent.obs_normalizer}
 
     def _checkpoint(self) -> None:
         """Write run_dir/checkpoint.safetensors: everything the run needs to continue (only
         ever at a batch boundary, where the counters, the log and the RNGs agree)."""
-        self._last_good = self._snapshot()
+        self._last_good = checkpoint.state_tensors(self._model())
         self.state.checkpoint_at = self.state.env_steps
         if self.run_dir is None:
             return
         self.log.flush()
-        tensors, agent_state = self.agent.state_for_checkpoint()
-        tensors["rng.torch"] = torch.get_rng_state()
-        tensors["returns"] = torch.tensor(self.state.returns, dtype=torch.float64)
-        run = dataclasses.asdict(self.state)
-        run.pop("returns")
-        state = {"agent": agent_state, "run": run, "progress_rows": len(self.log.rows),
-                 "envs": rng_states(self.envs), "collector_seed": self.collector.seed,
-                 "eval_envs": rng_states(self.evaluator.envs),
-                 "eval_seed": self.evaluator.collector.seed}
-        checkpoint.save(self.run_dir / CHECKPOINT_FILE, tensors, clean_json(state))
+        record = self.state.record(len(self.log.rows), torch.get_rng_state())
+        checkpoint.save_run(self.run_dir / CHECKPOINT_FILE, record, self.agent, self.collector,
+                            self.evaluator.collector)
 
     def _restore(self) -> None:
         assert self.run_dir is not None
-        tensors, state = checkpoint.load(self.run_dir / CHECKPOINT_FILE)
-        where = self.run_dir / CHECKPOINT_FILE
-        try:
-            if len(state["envs"]) != len(rng_states(self.envs)):
-                raise ValueError(f"it was written for {len(state['envs'])} envs")
-            self.agent.load_checkpoint(tensors, state["agent"])
-        except (RuntimeError, KeyError, ValueError) as exc:
-            raise ValueError(f"{where} does not match the settings in config.json "
-                             f"({str(exc).splitlines()[0]})") from None
-        torch.set_rng_state(tensors["rng.torch"])
-        set_rng_states(self.envs, state["envs"])
-        self.collector.seed = state["collector_seed"]
-        set_rng_states(self.evaluator.envs, state["eval_envs"])
-        self.evaluator.collector.seed = state["eval_seed"]
-        run = state["run"]
-        for key in ("solved_at", "last_eval"):
-            if run[key] is not None:
-                run[key] = tuple(float("nan") if x is None else x for x in run[key])
-        self.state = RunState(**run, returns=tensors["returns"].tolist())
-        if state["progress_rows"] and not (self.run_dir / "progress.csv").is_file():
-            raise FileNotFoundError(f"{self.run_dir / 'progress.csv'} not found: the "
-                                    "checkpoint covers rows of it")
-        rows = read_progress(self.run_dir) if state["progress_rows"] else []
+        record = checkpoint.load_run(self.run_dir / CHECKPOINT_FILE, self.agent,
+                                     self.collector, self.evaluator.collector)
+        torch.set_rng_state(record.torch_rng)
+        self.state = RunState.from_record(record)
+        progress = self.run_dir / "progress.csv"
+        if record.progress_rows and not progress.is_file():
+            raise FileNotFoundError(f"{progress} not found: the checkpoint covers rows of it")
+        rows = read_progress(self.run_dir) if record.progress_rows else []
         # the file may hold rows written after the checkpoint: they are done again
-        self.log.rows = rows[:state["progress_rows"]]
-        self._last_good = self._snapshot()
+        self.log.rows = rows[:record.progress_rows]
+        self._last_good = checkpoint.state_tensors(self._model())
 
     # ------------------------------------------------------------------ the loop
+    def run(self) -> dict:
+        """Train to the budget (or until solved with stop_when_solved, diverged or
+        interrupted), save, and return the summary. A trainer runs once."""
+        if self._started:
+            raise RuntimeError("a Trainer runs once: make a new one (or resume its run)")
+        self._started = True
+        with self._torch_globals():
+            interrupted = self._train_and_close()
+            with _sigint_deferred() as hits:
+                summary = self._finish(interrupted)
+        if hits:
+            summary["interrupted"] = True
+            if self.run_dir:
+                write_json(self.run_dir / "summary.json", summary)
+        elif self.run_dir:
+            self._plot()
+        return clean_json(summary)
+
+    def _train_and_close(self) -> bool:
+        """The run directory opened, the batches, the envs closed after them; whether a
+        Ctrl-C stopped them. An exception in training (an env or a loss that raises) saves
+        what was done and is raised again."""
+        try:
+            self._open_run_dir()
+        except BaseException:
+            self._close_envs()
+            raise
+        progress = _Progress(f"{self.algo_name} {self.settings.env}", self.agent.budget()[0],
+                             quiet=self.settings.quiet)
+        try:
+            self._train(progress)
+        except KeyboardInterrupt:
+            return True
+        except Exception as exc:
+            progress.close()
+            with _sigint_deferred():
+                self._finish(False, error=f"{type(exc).__name__}: {exc}")
+            raise
+        finally:
+            progress.close()
+            self._close_envs()
+        return False
+
+    def _close_envs(self) -> None:
+        self.evaluator.close()
+        self.envs.close()
+
+    def _train(self, progress: _Progress) -> None:
+        """Batch after batch to the end of the budget, a checkpoint or a flush of the log
+        between them, then the final evaluation."""
+        self._last_flush = self._last_checkpoint = time.perf_counter()
+        if self._last_good is None:
+            self._checkpoint()  # the initial state: a good model to fall back to
+        while not self.agent.finished():
+            with self._mid_batch():
+                go_on = self._batch()
+            if not go_on:
+                break
+            progress.update(self.agent.budget()[1:], self.state.env_steps, self.state.train_s,
+                            self.state.returns, self.state.last_eval[0])
+            self._checkpoint_or_flush()
+        if self.state.diverged_at is None and self.state.evaluated_at != self.agent.env_steps:
+            with self._mid_batch():
+                self._evaluate()  # the final evaluation
+
+    @contextlib.contextmanager
+    def _mid_batch(self) -> Iterator[None]:
+        """The span from a batch's start until it is logged and evaluated. An exception or a
+        Ctrl-C inside it leaves ``_cut`` set: the counters, the log and the RNGs disagree
+        there, so no checkpoint is written after it (the last one, at a boundary, stands)."""
+        self._cut = True
+        yield
+        self._cut = False
+
+    def _batch(self) -> bool:
+        """Collect, update, log and evaluate one batch; whether to go on (not when the run
+        diverged, or was solved with stop_when_solved)."""
+        state, start = self.state, self.agent.env_steps
+        batch, metrics = self._collect_and_update()
+        self._log_episodes(batch, start)
+        state.env_steps = self.agent.env_steps
+        if metrics is not None:
+            self._log_update(metrics)
+            if not self._finite(metrics):
+                state.diverged_at = state.env_steps
+                return False
+        if self._evaluation_due():
+            self._evaluate()
+            return not (self.settings.stop_when_solved and state.solved_at is not None)
+        return True
+
+    def _collect_and_update(self) -> tuple[Batch, dict[str, float] | None]:
+        """The batch and the update's metrics, timed into train_s and train_cpu_s; no update
+        on a batch of nothing but autoreset steps (it has nothing to learn)."""
+        cpu_clock = time.thread_time if self.threads.most == 1 else time.process_time
+        wall0, cpu0 = time.perf_counter(), cpu_clock()
+        batch = self.agent.collect(self.collector)
+        metrics = None
+        if batch.num_steps:
+            with self.threads.update() as n:
+                metrics = self.agent.update(batch)
+            used = self.state.updates_by_torch_threads
+            used[str(n)] = used.get(str(n), 0) + 1
+        self.state.train_s += time.perf_counter() - wall0
+        self.state.train_cpu_s += cpu_clock() - cpu0
+        return batch, metrics
+
+    def _log_episodes(self, batch: Batch, start: int) -> None:
+        """A progress row per episode the batch finished (``start``: env steps before it)."""
+        state = self.state
+        for r, n, end in zip(batch.episode_returns, batch.episode_lengths,
+                             batch.episode_end_steps, strict=True):
+            state.returns.append(r)
+            self.log.add(kind="episode", env_steps=start + end, wall_s=state.train_s,
+                         episode=len(state.returns), length=n, **{"return": r})
+            if self.tensorboard is not None:
+                self.tensorboard.add_scalar("charts/episodic_return", r, start + end)
+                self.tensorboard.add_scalar("charts/episodic_length", n, start + end)
+
+    def _log_update(self, metrics: dict[str, float]) -> None:
+        state = self.state
+        state.updates += 1
+        self.log.add(kind="update", env_steps=state.env_steps, wall_s=state.train_s,
+                     update=state.updates, **metrics)
+        if self.tensorboard is not None:
+            _tensorboard_update(self.tensorboard, metrics, state)
+
+    def _evaluation_due(self) -> bool:
+        """Whether an evaluation is due after this batch (the next one then scheduled)."""
+        state, every = self.state, self.settings.eval_every
+        if state.next_eval is None or state.env_steps < state.next_eval:
+            return False
+        state.next_eval += every * (1 + (state.env_steps - state.next_eval) // every)
+        return True
+
     def _evaluate(self) -> None:
-        st, agent = self.state, self.agent
-        st.evaluated_at = agent.env_steps
+        state, agent = self.state, self.agent
+        state.evaluated_at = agent.env_steps
         r = self.evaluator()
-        st.last_eval = (float(r.mean()), float(r.std()))
-        self.log.add(kind="eval", env_steps=agent.env_steps, wall_s=st.train_s,
-                     eval_mean=st.last_eval[0], eval_std=st.last_eval[1],
+        state.last_eval = (float(r.mean()), float(r.std()))
+        self.log.add(kind="eval", env_steps=agent.env_steps, wall_s=state.train_s,
+                     eval_mean=state.last_eval[0], eval_std=state.last_eval[1],
                      episode=agent.episodes)  # for eval rows: the episodes done so far
         if self.tensorboard is not None:
-            self.tensorboard.add_scalar("eval/mean_return", st.last_eval[0], agent.env_steps)
-        if self.target is not None and st.last_eval[0] >= self.target and st.solved_at is None:
-            st.solved_at = (agent.env_steps, st.train_s)
+            self.tensorboard.add_scalar("eval/mean_return", state.last_eval[0],
+                                        agent.env_steps)
+        if (self.target is not None and state.last_eval[0] >= self.target
+                and state.solved_at is None):
+            state.solved_at = (agent.env_steps, state.train_s)
 
     def _finite(self, metrics: dict[str, float]) -> bool:
         """A non-finite loss, gradient norm or parameter means the run diverged."""
@@ -258,122 +419,57 @@ class Trainer:
         return all(bool(torch.isfinite(p).all()) for m in self.agent.modules().values()
                    for p in m.parameters())
 
-    def run(self) -> dict:
-        s, agent, st = self.s, self.agent, self.state
-        last_flush = last_checkpoint = time.perf_counter()
-        interrupted = False
-        progress = _Progress(f"{self.algo_name} {s.env}", agent.budget()[0], quiet=s.quiet)
-        cpu_clock = time.thread_time if self.threads.most == 1 else time.process_time
-        try:
-            if self._last_good is None:
-                self._checkpoint()  # the initial state: a good model to fall back to
-            while not agent.finished():
-                self._at_boundary = False  # from here until the batch is logged
-                t0, c0 = time.perf_counter(), cpu_clock()
-                start = agent.env_steps
-                batch = agent.collect(self.collector)
-                metrics = None  # a batch of nothing but autoreset steps has nothing to learn
-                if batch.num_steps:
-                    with self.threads.update() as n:
-                        metrics = agent.update(batch)
-                    used = st.updates_by_torch_threads
-                    used[str(n)] = used.get(str(n), 0) + 1
-                st.train_s += time.perf_counter() - t0
-                st.train_cpu_s += cpu_clock() - c0
-                for r, n, end in zip(batch.episode_returns, batch.episode_lengths,
-                                     batch.episode_end_steps, strict=True):
-                    st.returns.append(r)
-                    self.log.add(kind="episode", env_steps=start + end, wall_s=st.train_s,
-                                 episode=len(st.returns), length=n, **{"return": r})
-                    if self.tensorboard is not None:
-                        self.tensorboard.add_scalar("charts/episodic_return", r, start + end)
-                        self.tensorboard.add_scalar("charts/episodic_length", n, start + end)
-                st.env_steps = agent.env_steps
-                if metrics is not None:
-                    st.updates += 1
-                    self.log.add(kind="update", env_steps=st.env_steps, wall_s=st.train_s,
-                                 update=st.updates, **metrics)
-                    if self.tensorboard is not None:
-                        _log_update(self.tensorboard, metrics, st)
-                    if not self._finite(metrics):
-                        st.diverged_at = st.env_steps
-                        break
-                if st.next_eval is not None and st.env_steps >= st.next_eval:
-                    st.next_eval += s.eval_every * (1 + (st.env_steps - st.next_eval)
-                                                    // s.eval_every)
-                    self._evaluate()
-                    if s.stop_when_solved and st.solved_at is not None:
-                        self._at_boundary = True  # logged and evaluated: a boundary
-                        break
-                progress.update(agent.budget()[1:], st.env_steps, st.train_s, st.returns,
-                                st.last_eval[0])
-                now = time.perf_counter()
-                if ((s.checkpoint_every and st.updates % s.checkpoint_every == 0)
-                        or (s.checkpoint_every_s and now - last_checkpoint
-                            > s.checkpoint_every_s)):
-                    self._checkpoint()
-                    last_checkpoint = last_flush = time.perf_counter()
-                elif self.run_dir and (st.updates == 1 or now - last_flush > FLUSH_EVERY_S):
-                    self.log.flush()
-                    last_flush = time.perf_counter()
-                self._at_boundary = True
-            if st.diverged_at is None and st.evaluated_at != agent.env_steps:
-                self._at_boundary = False
-                self._evaluate()  # the final evaluation
-                self._at_boundary = True
-        except KeyboardInterrupt:
-            interrupted = True
-        except Exception as exc:  # an env or a loss that raises: keep what was done, re-raise
-            progress.close()
-            with _sigint_deferred():
-                self._finish(False, error=f"{type(exc).__name__}: {exc}")
-            raise
-        finally:
-            progress.close()
-            self.evaluator.close()
-            self.envs.close()
-        with _sigint_deferred() as hits:
-            summary = self._finish(interrupted)
-        if hits:
-            summary["interrupted"] = True
-            if self.run_dir:
-                write_json(self.run_dir / "summary.json", summary)
-        elif self.run_dir:
-            self._plot()
-        return clean_json(summary)
+    def _checkpoint_or_flush(self) -> None:
+        """Between batches: a checkpoint when one is due (every checkpoint_every updates or
+        checkpoint_every_s seconds), else progress.csv after the first update and every
+        FLUSH_EVERY_S seconds."""
+        settings, updates, now = self.settings, self.state.updates, time.perf_counter()
+        if ((settings.checkpoint_every and updates % settings.checkpoint_every == 0)
+                or (settings.checkpoint_every_s
+                    and now - self._last_checkpoint > settings.checkpoint_every_s)):
+            self._checkpoint()
+            self._last_checkpoint = self._last_flush = time.perf_counter()
+        elif self.run_dir and (updates == 1 or now - self._last_flush > FLUSH_EVERY_S):
+            self.log.flush()
+            self._last_flush = time.perf_counter()
+
+    def _summary(self) -> dict:
+        state, settings = self.state, self.settings
+        solved = state.solved_at
+        return {
+            "algo": self.algo_name, "env": settings.env, "seed": settings.seed,
+            "episodes": len(state.returns), "env_steps": state.env_steps,
+            "train_wall_s": round(state.train_s, 4), "train_cpu_s": round(state.train_cpu_s, 4),
+            "solved": solved is not None,
+            "solved_at_env_steps": None if solved is None else solved[0],
+            "solved_at_train_wall_s": None if solved is None else round(solved[1], 4),
+            "final_eval_mean": state.last_eval[0], "final_eval_std": state.last_eval[1],
+            "updates_by_torch_threads": dict(sorted(state.updates_by_torch_threads.items())),
+            "paths": reference.summary(),
+        }
 
     def _finish(self, interrupted: bool, error: str | None = None) -> dict:
         """Save in the order that keeps the most: the log, the model, the checkpoint, then
         the summary (the plot comes after, and may fail without losing any of them)."""
-        st, s = self.state, self.s
-        summary: dict = {
-            "algo": self.algo_name, "env": s.env, "seed": s.seed, "episodes": len(st.returns),
-            "env_steps": st.env_steps, "train_wall_s": round(st.train_s, 4),
-            "train_cpu_s": round(st.train_cpu_s, 4),
-            "solved": st.solved_at is not None,
-            "solved_at_env_steps": None if st.solved_at is None else st.solved_at[0],
-            "solved_at_train_wall_s": None if st.solved_at is None else round(st.solved_at[1], 4),
-            "final_eval_mean": st.last_eval[0], "final_eval_std": st.last_eval[1],
-            "updates_by_torch_threads": dict(sorted(st.updates_by_torch_threads.items())),
-        }
+        state = self.state
+        summary = self._summary()
         if interrupted:
             summary["interrupted"] = True
         if error is not None:
             summary["error"] = error
-        if st.diverged_at is not None:
+        if state.diverged_at is not None:
             # the model to keep is the last good checkpoint, not the non-finite one
             assert self._last_good is not None
-            self._use_snapshot(self._last_good)
-            summary |= {"diverged": True, "diverged_at_env_steps": st.diverged_at,
-                        "model_from_env_steps": st.checkpoint_at}
+            checkpoint.load_state_tensors(self._model(), self._last_good)
+            summary |= {"diverged": True, "diverged_at_env_steps": state.diverged_at,
+                        "model_from_env_steps": state.checkpoint_at}
         if self.run_dir:
             summary["run_dir"] = str(self.run_dir)
             self.log.flush()
-            save_modules(self.run_dir / MODEL_FILE, self.agent.modules(),
-                         model_extras(self.agent.policy))
+            save_modules(self.run_dir / MODEL_FILE, self._model())
             # a checkpoint only where the counters, the log and the RNGs agree: after a Ctrl-C
             # in the middle of a batch the last one (at a batch boundary) stands
-            if st.diverged_at is None and error is None and self._at_boundary:
+            if state.diverged_at is None and error is None and not self._cut:
                 self._checkpoint()
             write_json(self.run_dir / "summary.json", summary)
         if self.tensorboard is not None:
@@ -390,8 +486,9 @@ class Trainer:
             assert self.run_dir is not None
             evals = [(r["episode"], r["eval_mean"]) for r in self.log.rows
                      if r["kind"] == "eval"]
+            settings = self.settings
             learning_curve(self.state.returns, self.run_dir / "learning_curve.png",
-                           title=f"{self.algo_name} on {self.s.env} (seed {self.s.seed})",
+                           title=f"{self.algo_name} on {settings.env} (seed {settings.seed})",
                            target=self.target, evals=evals)
         except (Exception, KeyboardInterrupt) as exc:
             print(f"rlf: warning: learning_curve.png not written ({exc or type(exc).__name__})",
@@ -420,20 +517,22 @@ TENSORBOARD_KEYS = {  # the names CleanRL's scripts log (Stable-Baselines3 users
     "clip_range": "charts/clip_range", "epochs_run": "charts/epochs_run"}
 
 
-def _tensorboard(run_dir: Path):
+def _tensorboard_class():
+    """TensorBoard's SummaryWriter; a ValueError that says how to install it if missing."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
         raise ValueError("--tensorboard needs TensorBoard: pip install "
                          "'rlfoundations[tensorboard]'") from None
-    return SummaryWriter(str(run_dir / "tensorboard"))
+    return SummaryWriter
 
 
-def _log_update(writer, metrics: dict[str, float], st: RunState) -> None:
+def _tensorboard_update(writer, metrics: dict[str, float], state: RunState) -> None:
     for key, value in metrics.items():
         if key in TENSORBOARD_KEYS and math.isfinite(value):
-            writer.add_scalar(TENSORBOARD_KEYS[key], value, st.env_steps)
-    writer.add_scalar("charts/SPS", st.env_steps / max(st.train_s, 1e-9), st.env_steps)
+            writer.add_scalar(TENSORBOARD_KEYS[key], value, state.env_steps)
+    writer.add_scalar("charts/SPS", state.env_steps / max(state.train_s, 1e-9),
+                      state.env_steps)
 
 
 class _Progress:

@@ -19,7 +19,17 @@ So ``reinforce.py``, ``a2c.py`` and ``ppo.py`` differ only in ``learn``. The tra
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Generic, Literal, Protocol, TypeVar, runtime_checkable
+from typing import (
+    Any,
+    ClassVar,
+    Generic,
+    Literal,
+    Protocol,
+    TypeVar,
+    get_args,
+    get_origin,
+    runtime_checkable,
+)
 
 import gymnasium as gym
 import numpy as np
@@ -27,6 +37,7 @@ import torch
 from torch import nn
 
 from rlfoundations.advantages import gae
+from rlfoundations.checkpoint import load_state_tensors, state_tensors
 from rlfoundations.nn import Actor, Policy, make_actor, orthogonal_init, policy_for, value_for
 from rlfoundations.normalization import ObservationNormalizer, RewardScaler
 from rlfoundations.rollout import Batch, Collector, concat_envs
@@ -40,10 +51,15 @@ class Algorithm(Protocol):
     """What the trainer needs of an algorithm."""
 
     name: ClassVar[str]
+    settings_type: ClassVar[type[TrainSettings]]
+    """The settings class it is built from (``settings.ALGORITHM_SETTINGS[name]``)."""
     metrics: ClassVar[tuple[str, ...]]
     """The names of the numbers ``update`` returns (columns of progress.csv)."""
     policy: Policy
     actor: Actor
+    obs_normalizer: ObservationNormalizer | None
+    """The running observation statistics the policy acts on (also ``policy.obs_normalizer``),
+    or None: the collector moves them, model.safetensors stores them as "obs_norm.*"."""
     env_steps: int
     """Env transitions collected so far (autoreset steps excluded)."""
     episodes: int
@@ -66,7 +82,7 @@ class Algorithm(Protocol):
         ...
 
     def modules(self) -> dict[str, nn.Module]:
-        """The networks to save, by name."""
+        """The networks to save, by name ("policy", "value")."""
         ...
 
     def state_for_checkpoint(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -127,15 +143,25 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
     """Policy pi_theta, optional critic V_phi, their optimizer, and the collection mode."""
 
     name: ClassVar[str]
+    settings_type: ClassVar[type[TrainSettings]]
     collection: ClassVar[Literal["episodes", "steps"]]
     metrics: ClassVar[tuple[str, ...]]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """``settings_type`` is the class's parameter: ``A2C(OnPolicyAlgorithm[A2CSettings])``
+        has A2CSettings (written once, where the type checker reads it too)."""
+        super().__init_subclass__(**kwargs)
+        for base in cls.__dict__.get("__orig_bases__", ()):
+            if get_origin(base) is OnPolicyAlgorithm:
+                cls.settings_type = get_args(base)[0]
 
     def __init__(self, s: SettingsT, observation_space: gym.Space, action_space: gym.Space,
                  rng: np.random.Generator):
         self.s = s
         self.policy = policy_for(s, observation_space, action_space)
+        shared_trunk = isinstance(s, ActorCriticSettings) and s.shared_trunk
         self.value = (value_for(self.policy, self.policy.obs_dim, s.vf_hidden,
-                                s.activation, getattr(s, "shared_trunk", False))
+                                s.activation, shared_trunk)
                       if self.uses_critic() else None)
         if s.ortho_init:
             orthogonal_init(self.policy, self.value)
@@ -150,7 +176,8 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
             groups.append({"params": value_params, "lr": vf_lr, "initial_lr": vf_lr})
         self.optimizer = adam(groups, s.adam_eps)
         self.actor = make_actor(self.policy, rng, action_space)
-        self.obs_normalizer = self.reward_scaler = None
+        self.obs_normalizer: ObservationNormalizer | None = None
+        self.reward_scaler: RewardScaler | None = None
         if s.normalize_obs:  # the policy carries it: evaluation and saved runs use it too
             self.obs_normalizer = ObservationNormalizer(self.policy.obs_dim, s.clip_obs)
             self.policy.obs_normalizer = self.obs_normalizer
@@ -245,8 +272,7 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
     # ------------------------------------------------------------------ checkpoints
     def state_for_checkpoint(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         """(tensors, JSON-able state): networks, optimizer, shuffler, counters, actor."""
-        tensors = {f"{name}.{k}": v for name, m in self.modules().items()
-                   for k, v in m.state_dict().items()}
+        tensors = state_tensors({**self.modules(), **self._normalizers()})
         opt = self.optimizer.state_dict()
         for idx, per_param in opt["state"].items():
             for key, value in per_param.items():
@@ -256,10 +282,6 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         actor_state, block = self.actor.rng_state()
         if block is not None:
             tensors["actor.noise_block"] = torch.from_numpy(block)
-        for name, norm in (("obs_norm", self.obs_normalizer), ("reward_norm", self.reward_scaler)):
-            if norm is not None:
-                for key, value in norm.state_dict().items():
-                    tensors[f"{name}.{key}"] = torch.from_numpy(np.asarray(value))
         groups = [{k: list(v) if isinstance(v, tuple) else v for k, v in g.items()}
                   for g in opt["param_groups"]]
         state = {"optimizer_groups": groups, "env_steps": self.env_steps,
@@ -269,10 +291,7 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
 
     def load_checkpoint(self, tensors: dict[str, torch.Tensor], state: dict[str, Any]) -> None:
         """Restore what :meth:`state_for_checkpoint` captured."""
-        for name, m in self.modules().items():
-            prefix = f"{name}."
-            m.load_state_dict({k[len(prefix):]: v for k, v in tensors.items()
-                               if k.startswith(prefix)}, strict=True)
+        load_state_tensors(self.modules(), tensors)
         per_param: dict[int, dict[str, torch.Tensor]] = {}
         for key, value in tensors.items():
             if key.startswith("optim."):
@@ -283,16 +302,16 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         self.optimizer.load_state_dict({"state": per_param, "param_groups": groups})
         if self.generator is not None:
             self.generator.set_state(tensors["rng.minibatch"])
-        for name, norm in (("obs_norm", self.obs_normalizer), ("reward_norm", self.reward_scaler)):
-            if norm is not None:
-                norm.load_state_dict({k[len(name) + 1:]: v.numpy() for k, v in tensors.items()
-                                      if k.startswith(name + ".")})
+        load_state_tensors(self._normalizers(), tensors)
         if self.reward_scaler is not None:  # the envs restart from a reset: so do the
             self.reward_scaler.returns[:] = 0.0  # running discounted returns
         block = tensors.get("actor.noise_block")
         self.actor.set_rng_state(state["actor"], None if block is None else block.numpy())
         self.env_steps, self.episodes = int(state["env_steps"]), int(state["episodes"])
         self._used_before_batch = int(state["used_before_batch"])
+
+    def _normalizers(self) -> dict[str, ObservationNormalizer | RewardScaler | None]:
+        return {"obs_norm": self.obs_normalizer, "reward_norm": self.reward_scaler}
 
     def step(self, loss: torch.Tensor) -> float:
         """One optimizer step on ``loss``; the gradient norm before clipping."""

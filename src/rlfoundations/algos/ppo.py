@@ -27,8 +27,8 @@ from typing import Any, ClassVar
 
 import torch
 
+import rlfoundations.algos.ppo_fast as ppo_fast
 from rlfoundations.advantages import normalize
-from rlfoundations.algos import ppo_fast
 from rlfoundations.algos.base import OnPolicyAlgorithm, explained_variance, flat, flat_arrays
 from rlfoundations.rollout import Batch
 from rlfoundations.settings import PPOSettings

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rlfoundations import __version__
+from rlfoundations._version import __version__
 from rlfoundations.rlhf.finetune import Finetuner
 from rlfoundations.rlhf.language import Language, lengths, make_language
 from rlfoundations.rlhf.model import RewardModel, TinyLM, n_params
