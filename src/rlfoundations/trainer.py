@@ -1,9 +1,20 @@
 """The training loop every algorithm shares: collect -> update -> log -> evaluate -> save.
 
 An algorithm (``rlfoundations.algos.base.Algorithm``) provides ``collect(collector) ->
-Batch``, ``update(batch) -> metrics``, ``finished()``, ``budget()``, ``modules()`` and its
-counters; everything else (seeding, envs, run directory, progress bar, evaluation, Ctrl-C)
-lives here, once.
+Batch``, ``update(batch) -> metrics``, ``finished()``, ``budget()``, ``modules()``, its
+observation normalizer and its counters; everything else (seeding, envs, run directory,
+progress bar, evaluation, Ctrl-C) lives here, once. ``Trainer.run`` reads as its steps:
+
+    _open_run_dir          config.json, an old run's files removed (with overwrite)
+    _train                 batch after batch, each one
+      _collect_and_update    the timed part: a batch and the update on it
+      _log_episodes, _log_update, then _evaluate when one is due
+      _checkpoint_or_flush   between batches, where a checkpoint may be written
+    _finish                the log, the model, the checkpoint, the summary, in that order
+
+The run's torch thread count and global RNG are swapped in while it runs and the caller's
+put back after it (``Trainer._torch_globals``): ``train()`` called twice in a notebook
+finds torch as it left it.
 
 Timing: ``train_wall_s`` counts collection and updates only; evaluation, logging and
 file writes are excluded, so "time to solve" measures learning, not bookkeeping;
