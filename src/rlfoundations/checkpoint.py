@@ -1,13 +1,19 @@
 """Checkpoints: what a run needs to continue as if it had never stopped, in one file.
 
     run_dir/checkpoint.safetensors
-      tensors    the networks ("policy.*", "value.*"), Adam's moments and step counts
+      tensors    the networks ("policy.*", "value.*"), the normalizers' statistics
+                 ("obs_norm.*", "reward_norm.*"), Adam's moments and step counts
                  ("optim.<i>.<key>"), the minibatch shuffler's state, torch's global RNG,
                  the actor's pre-drawn noise block, the episode returns so far
       metadata   {"state": JSON}: counters, the optimizer's parameter groups, the numpy
                  Generator states of the actor, the training envs and the evaluation envs,
                  the trainer's bookkeeping (next evaluation, solved at, last evaluation),
                  and how many rows of progress.csv the checkpoint covers
+
+The trainer writes it with :func:`save_run` at a batch boundary and reads it back with
+:func:`load_run`. :func:`state_tensors` and :func:`load_state_tensors` are the one way a
+set of networks and normalizers becomes "<name>.<key>" tensors and back: the checkpoint,
+model.safetensors (``runs.save_modules``) and the trainer's last good model use them.
 
 One file written atomically (``runs.atomic_write``): a run killed at any moment leaves the
 previous checkpoint or the new one, never a mix. safetensors stores the tensors and its

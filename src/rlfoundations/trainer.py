@@ -123,8 +123,8 @@ class RunState:
     def record(self, progress_rows: int, torch_rng: torch.Tensor) -> RunRecord:
         """What a checkpoint keeps of the trainer."""
         run = dataclasses.asdict(self)
-        return RunRecord(run=run, returns=run.pop("returns"), progress_rows=progress_rows,
-                         torch_rng=torch_rng)
+        returns = run.pop("returns")  # a tensor of the checkpoint, not JSON
+        return RunRecord(run, returns, progress_rows, torch_rng)
 
     @classmethod
     def from_record(cls, record: RunRecord) -> RunState:
@@ -159,7 +159,7 @@ class Trainer:
             self._build(resume)
         self._started = False
         self._last_flush = self._last_checkpoint = time.perf_counter()
-        self._cut = False
+        self._inside_batch = False
 
     def _build(self, resume: bool) -> None:
         """The envs, the algorithm, the collector, the evaluator and the log (restored from
@@ -340,11 +340,12 @@ class Trainer:
     @contextlib.contextmanager
     def _mid_batch(self) -> Iterator[None]:
         """The span from a batch's start until it is logged and evaluated. An exception or a
-        Ctrl-C inside it leaves ``_cut`` set: the counters, the log and the RNGs disagree
-        there, so no checkpoint is written after it (the last one, at a boundary, stands)."""
-        self._cut = True
+        Ctrl-C inside it leaves ``_inside_batch`` set: the counters, the log and the RNGs
+        disagree there, so no checkpoint is written after it (the last one, at a batch
+        boundary, stands)."""
+        self._inside_batch = True
         yield
-        self._cut = False
+        self._inside_batch = False
 
     def _batch(self) -> bool:
         """Collect, update, log and evaluate one batch; whether to go on (not when the run
@@ -480,7 +481,7 @@ class Trainer:
             save_modules(self.run_dir / MODEL_FILE, self._model())
             # a checkpoint only where the counters, the log and the RNGs agree: after a Ctrl-C
             # in the middle of a batch the last one (at a batch boundary) stands
-            if state.diverged_at is None and error is None and not self._cut:
+            if state.diverged_at is None and error is None and not self._inside_batch:
                 self._checkpoint()
             write_json(self.run_dir / "summary.json", summary)
         if self.tensorboard is not None:
