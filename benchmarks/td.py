@@ -1,0 +1,129 @@
+"""Tabular TD learning: N runs stepped together against a plain per-step Python loop.
+
+    python benchmarks/td.py speed [--runs 1000] [--episodes 500] [--loop-runs 20]
+                                  [--repeats 3]
+    python benchmarks/td.py budgets [--runs 100] [--out build/td-budgets.json]
+
+``speed``: Q-learning on CliffWalking (epsilon 0.1, alpha 0.5, gamma 1), 1,000 runs of 500
+episodes each through ``rlfoundations.td.learn_q``, against the loop that Gymnasium's
+tutorials and most course code write (one run at a time, ``env.step`` and one Q-table
+update per step), timed on ``--loop-runs`` runs and scaled to the same number of runs (the
+runs are independent, so the loop's time is linear in them). CPU time of this process
+(numpy is single-threaded at these sizes), medians over ``--repeats``; the two alternate.
+
+``budgets``: for every control algorithm on FrozenLake 8x8 (slippery) and Taxi with its
+preset (``rlfoundations/presets/td.json``), the episodes after which at least 95% of
+``--runs`` runs have a greedy policy whose exact value at the start is within 1% of V*.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+
+def vectorized(runs: int, episodes: int, seed: int) -> float:
+    from rlfoundations.mdp.examples import from_gymnasium
+    from rlfoundations.td import Schedule, learn_q
+
+    mdp = from_gymnasium("CliffWalking-v1", 1.0)
+    t0 = time.process_time()
+    res = learn_q(mdp, algo="q-learning", runs=runs, episodes=episodes, alpha=0.5,
+                  epsilon=Schedule(0.1), seed=seed)
+    seconds = time.process_time() - t0
+    assert np.isfinite(res.returns).all()
+    return seconds
+
+
+def plain_loop(runs: int, episodes: int, seed: int) -> float:
+    """Q-learning as a tutorial writes it: a Python loop over steps of one Gymnasium env."""
+    import gymnasium as gym
+
+    env = gym.make("CliffWalking-v1")
+    n_s, n_a = env.observation_space.n, env.action_space.n
+    rng = np.random.default_rng(seed)
+    t0 = time.process_time()
+    for run in range(runs):
+        Q = np.zeros((n_s, n_a))
+        for episode in range(episodes):
+            s, _ = env.reset(seed=seed * 1_000_003 + run * 1009 + episode)
+            done = False
+            while not done:
+                if rng.random() < 0.1:
+                    a = int(rng.integers(n_a))
+                else:
+                    best = np.flatnonzero(Q[s] == Q[s].max())
+                    a = int(best[rng.integers(len(best))])
+                s2, r, terminated, truncated, _ = env.step(a)
+                target = r + (0.0 if terminated else Q[s2].max())
+                Q[s, a] += 0.5 * (target - Q[s, a])
+                s, done = s2, terminated or truncated
+    return time.process_time() - t0
+
+
+def speed(args) -> None:
+    vec, loop = [], []
+    for k in range(args.repeats):
+        vec.append(vectorized(args.runs, args.episodes, k))
+        loop.append(plain_loop(args.loop_runs, args.episodes, k) * args.runs / args.loop_runs)
+        print(f"repeat {k}: vectorized {vec[-1]:.2f} s, loop {loop[-1]:.1f} s "
+              f"(scaled from {args.loop_runs} runs)", flush=True)
+    v, lp = statistics.median(vec), statistics.median(loop)
+    print(f"\n| Q-learning, CliffWalking, {args.runs} runs x {args.episodes} episodes | CPU s |")
+    print("|---|---|")
+    print(f"| rlfoundations.td.learn_q (N runs as arrays) | {v:.2f} |")
+    print(f"| plain per-step loop (Gymnasium env, scaled from {args.loop_runs} runs) | "
+          f"{lp:.1f} |")
+    print(f"| ratio | {lp / v:.0f}x |")
+
+
+def budgets(args) -> None:
+    from rlfoundations.mdp.examples import make
+    from rlfoundations.td import CONTROL_ALGOS, learn_q
+    from rlfoundations.td.presets import td_settings
+
+    table = {}
+    for name in ("frozenlake8x8", "taxi"):
+        mdp = make(name)
+        for algo in CONTROL_ALGOS:
+            if algo == "soft-q":
+                continue  # it learns the soft Q*, whose greedy policy is not V*'s target
+            s = td_settings(name, algo, runs=args.runs)
+            t0 = time.process_time()
+            res = learn_q(mdp, s)
+            cpu = time.process_time() - t0
+            gap = res.V_star_start - res.greedy_value
+            ok = np.isfinite(gap) & (gap <= 0.01 * abs(res.V_star_start))
+            share = ok.mean(axis=0)
+            hit = np.flatnonzero(share >= 0.95)
+            needed = int(res.eval_episodes[hit[0]]) if len(hit) else None
+            table[f"{name}:{algo}"] = {"episodes_needed": needed,
+                                       "share_within_1pct_at_end": float(share[-1]),
+                                       "budget": s.episodes, "cpu_s": round(cpu, 1)}
+            print(name, algo, table[f"{name}:{algo}"], flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(table, f, indent=1)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    sp = sub.add_parser("speed")
+    sp.add_argument("--runs", type=int, default=1000)
+    sp.add_argument("--episodes", type=int, default=500)
+    sp.add_argument("--loop-runs", type=int, default=20)
+    sp.add_argument("--repeats", type=int, default=3)
+    bp = sub.add_parser("budgets")
+    bp.add_argument("--runs", type=int, default=100)
+    bp.add_argument("--out")
+    args = p.parse_args()
+    speed(args) if args.what == "speed" else budgets(args)
+
+
+if __name__ == "__main__":
+    main()
