@@ -49,6 +49,7 @@ import torch
 from torch import nn
 
 from rlfoundations.algos import ppo_fast
+from rlfoundations.algos.ppo_common import RolloutTensors
 from rlfoundations.nn import GaussianPolicy, ValueNetwork
 
 OBS_DIM, ACT_DIM, N_STEPS = 17, 6, 512
@@ -435,29 +436,32 @@ class ManualPPO:
         """Parameters ("p") or gradients ("g") in [*policy.parameters(),
         *value.parameters()] order and shapes."""
         d = self.p if which == "p" else self.g
-        return [place(d) for _, place in self.net.places]
+        return [locate(d) for _, locate in self.net.param_locators]
 
     def policy_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
         return [(self.p[f"w{k}"][0], self.p[f"b{k}"][0, 0]) for k in (1, 2, 3)]
 
+    @torch.no_grad()
     def values(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net.values(obs)
+        return self.net.forward(obs)[-1][1, :, 0]
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net.log_prob(obs, actions)
 
     def loss_and_grad(self, o, a, olp, adv, ret):
         cfg = self.cfg
-        return self.net.loss_and_grad(o, a, olp, normalize(adv), ret, ret, cfg.clip_range,
-                                      None, cfg.vf_coef, cfg.ent_coef)
+        return self.net.loss_and_grad(RolloutTensors(o, a, olp, normalize(adv), ret, ret),
+                                      clip=cfg.clip_range, clip_vf=None, vf_coef=cfg.vf_coef,
+                                      ent_coef=cfg.ent_coef)
 
     def update(self, data, gen: torch.Generator) -> dict[str, float]:
         obs, actions, advantages, returns = data
-        sums, norms, steps = ppo_fast.ppo_epochs(
-            self.net, obs, actions, self.net.log_prob(obs, actions), advantages, returns,
-            returns, self.settings, self.cfg.clip_range, self.cfg.lr, gen,
-            self.settings.n_epochs)
-        return {"loss": float(sums[0]) / steps, "grad_norm": norms / steps}
+        data = RolloutTensors(obs, actions, self.net.log_prob(obs, actions), advantages,
+                              returns, returns)
+        stats = ppo_fast.ppo_epochs(self.net, data, self.settings, self.cfg.clip_range,
+                                    self.cfg.lr, gen, self.settings.n_epochs)
+        return {"loss": float(stats.sums[0]) / stats.steps,
+                "grad_norm": stats.grad_norms / stats.steps}
 
 
 # --------------------------------------------------------------------------- equivalence

@@ -177,14 +177,14 @@ def test_recompute_advantages_uses_the_critic_each_epoch_left(fast, monkeypatch)
     rewards = once.scaled_rewards(batch)  # the same rollout through an equal, fresh scaler
     inner = a._fast_epochs if fast else a._epochs
 
-    def spy(obs, actions, old_log_prob, adv, ret, old_values, clip, n_epochs):
+    def spy(data, clip, n_epochs):
         v = values_of(a.value, batch.obs)  # the critic now
-        seen.append((adv.clone(), ret.clone(), old_log_prob.clone()))
+        seen.append((data.advantages.clone(), data.returns.clone(), data.old_log_prob.clone()))
         expected.append(flat(batch, *gae(rewards, v[:-1], v[1:], batch.terminated,
                                          batch.truncated, a.s.gamma, a.s.gae_lambda,
                                          batch.valid))[2:])
         assert n_epochs == 1
-        return inner(obs, actions, old_log_prob, adv, ret, old_values, clip, n_epochs)
+        return inner(data, clip, n_epochs)
 
     monkeypatch.setattr(a, "_fast_epochs" if fast else "_epochs", spy)
     metrics = a.update(batch)

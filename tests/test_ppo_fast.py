@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from rlfoundations.algos import ppo_fast
+from rlfoundations.algos.ppo_common import RolloutTensors
 from rlfoundations.algos.ppo import PPO, clipped_surrogate, clipped_value_loss
 from rlfoundations.envs import make_env
 from rlfoundations.nn import GaussianPolicy, ValueNetwork
@@ -59,11 +60,12 @@ def test_loss_and_gradient_equal_autograd(hidden, activation, clip_vf):
     net = ppo_fast.StackedActorCritic(policy, value)
     net.load()
     fast_loss, fast_pg, fast_vl, *_ = net.loss_and_grad(
-        obs, actions, old_log_prob, adv, ret, old_values, clip, clip_vf, vf_coef, ent_coef)
+        RolloutTensors(obs, actions, old_log_prob, adv, ret, old_values), clip=clip,
+        clip_vf=clip_vf, vf_coef=vf_coef, ent_coef=ent_coef)
     torch.testing.assert_close(fast_loss, loss.detach(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fast_pg, pg.detach(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fast_vl, vl.detach(), rtol=1e-5, atol=1e-6)
-    by_param = {id(p): place(net.g) for p, place in net.places}
+    by_param = {id(p): locate(net.g) for p, locate in net.param_locators}
     for p, g in zip(params, grads, strict=True):
         torch.testing.assert_close(by_param[id(p)], g, rtol=1e-4, atol=1e-6)
     # the critic's padded output columns get no gradient

@@ -11,25 +11,32 @@ with A_t from GAE(gamma, lambda) (normalized per minibatch), R_t = A_t + V_old(s
 (with ``recompute_advantages``, A_t and R_t from the current critic before every epoch but
 the first, while pi_old and V_old stay the rollout's), gradient-norm clipping, optional
 linear annealing of lr and eps, and an optional early stop of the epochs once the
-approximate KL(pi_old || pi) exceeds 1.5 target_kl. The optional value clipping is
+approximate KL(pi_old || pi) exceeds 1.5 target_kl (after that minibatch's step, where
+Stable-Baselines3 stops before it: ``ppo_common.target_kl_exceeded``). The optional value
+clipping is
 Stable-Baselines3's: V is clipped to V_old +- clip_range_vf before the squared error (not
 the max of clipped and unclipped errors, as in baselines).
 
 Two paths take the same gradient steps: the autograd loop below (the reference) and, where
 the networks allow (``fast_update``; a Gaussian MLP policy with a separate critic of the
-same hidden sizes), ``rlfoundations.algos.ppo_fast``'s hand-written backward pass over both
-networks stacked, 2 to 3x cheaper a step on one CPU core.
+same hidden sizes, ``ppo_fast.unsupported``), ``rlfoundations.algos.ppo_fast``'s
+hand-written backward pass over both networks stacked, cheaper a step on the CPU
+(``benchmarks/ppo_update.py``). ``rlfoundations.reference.forced()`` (``RLF_REFERENCE=1``,
+``reference_paths()``) makes every update take the reference, as ``fast_update=False`` does.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, ClassVar
 
 import torch
 
+from rlfoundations import reference
 from rlfoundations.advantages import normalize
 from rlfoundations.algos import ppo_fast
 from rlfoundations.algos.base import OnPolicyAlgorithm, explained_variance, flat, flat_arrays
+from rlfoundations.algos.ppo_common import EpochStats, RolloutTensors, target_kl_exceeded
 from rlfoundations.rollout import Batch
 from rlfoundations.settings import PPOSettings
 
@@ -62,7 +69,7 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         self.fast: ppo_fast.StackedActorCritic | None = None
         """The stacked networks of the fast path (None: the autograd reference)."""
         self.fast_refused = ppo_fast.unsupported(self.policy, self.value, self.s)
-        """Why the fast path does not apply (None: it does)."""
+        """Why the fast path does not apply to these networks and settings (None: it does)."""
         if self.s.fast_update and self.fast_refused is None:
             assert isinstance(self.value, ppo_fast.ValueNetwork)
             self.fast = ppo_fast.StackedActorCritic(self.policy,  # type: ignore[arg-type]
@@ -76,59 +83,66 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         advantages, returns, values = self.advantages(batch, s.gae_lambda, rewards)
         obs, actions, adv, ret, old_values = flat(batch, advantages, returns, values)
         clip = s.clip_range * (budget_left if s.anneal_clip else 1.0)
-        m = len(obs)
-        per_epoch = -(-m // s.batch_size)
-        epochs = self._fast_epochs if self.fast is not None else self._epochs
-        if self.fast is not None:  # the modules own the parameters (a restored snapshot too);
-            self.fast.load()       # each epoch on the stacked networks stores them back
-        old_log_prob = self._log_prob(obs, actions)  # pi_old: the policy that collected
+        per_epoch = -(-len(obs) // s.batch_size)
+        fast = self._fast_path()
+        epochs = self._fast_epochs if fast is not None else self._epochs
+        if fast is not None:  # the modules own the parameters (a restored snapshot too);
+            fast.load()       # each epoch on the stacked networks stores them back
+        with torch.no_grad():  # log pi_old(a_t|s_t), of the policy that collected
+            old_log_prob = (fast.log_prob(obs, actions) if fast is not None
+                            else self.policy.log_prob_entropy(obs, actions)[0])
+        data = RolloutTensors(obs, actions, old_log_prob, adv, ret, old_values)
         if not s.recompute_advantages:
-            sums, norms, steps = epochs(obs, actions, old_log_prob, adv, ret, old_values, clip,
-                                        s.n_epochs)
+            stats = epochs(data, clip, s.n_epochs)
         else:  # A_t and R_t again before every pass, from the critic as the last pass left it
-            sums, norms, steps = torch.zeros(6), 0.0, 0
+            stats = EpochStats()
             for epoch in range(s.n_epochs):
                 if epoch:  # (the metrics below stay those of the rollout's critic)
                     adv_e, ret_e, _ = self.advantages(batch, s.gae_lambda, rewards)
                     adv, ret = flat_arrays(batch, adv_e, ret_e)
-                e_sums, e_norms, e_steps = epochs(obs, actions, old_log_prob, adv, ret,
-                                                  old_values, clip, 1)
-                sums, norms, steps = sums + e_sums, norms + e_norms, steps + e_steps
-                if e_steps < per_epoch:
-                    break  # the target KL was exceeded: no more epochs
+                    data = dataclasses.replace(data, advantages=adv, returns=ret)
+                passed = epochs(data, clip, 1)
+                stats += passed
+                if passed.stopped and passed.steps < per_epoch:
+                    break  # (a stop on an epoch's last minibatch does not: target_kl_exceeded)
         names = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
-        means = (sums / max(steps, 1)).tolist()
+        steps = max(stats.steps, 1)
+        means = (stats.sums / steps).tolist()
         return dict(zip(names, means, strict=True)) | {
-            "grad_norm": norms / max(steps, 1), "clip_range": clip,
+            "grad_norm": stats.grad_norms / steps, "clip_range": clip,
             "explained_variance": explained_variance(values[batch.valid], returns[batch.valid]),
-            "epochs_run": steps / per_epoch}
+            "epochs_run": stats.steps / per_epoch}
 
-    @torch.no_grad()
-    def _log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """log pi_old(a_t|s_t), on the path that takes the steps."""
-        if self.fast is not None:
-            return self.fast.log_prob(obs, actions)
-        return self.policy.log_prob_entropy(obs, actions)[0]
+    def _fast_path(self) -> ppo_fast.StackedActorCritic | None:
+        """The stacked networks where this update takes the fast path; None where it takes
+        the reference: networks or settings it does not implement, ``fast_update=False``, or
+        ``rlfoundations.reference.forced()``, asked at every update. Adam's state goes back
+        to the optimizer when the reference takes over, so either path continues the other."""
+        if self.fast is None or not reference.forced():
+            return self.fast
+        if self._adam_loaded:
+            self.fast.store_adam(self.optimizer)
+            self._adam_loaded = False  # read again if the fast path runs once more
+        return None
 
-    def _fast_epochs(self, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
-                     adv: torch.Tensor, ret: torch.Tensor, old_values: torch.Tensor,
-                     clip: float, n_epochs: int) -> tuple[torch.Tensor, float, int]:
+    def _fast_epochs(self, data: RolloutTensors, clip: float, n_epochs: int) -> EpochStats:
         """``n_epochs`` passes on the stacked networks, which ``learn`` loaded from the
-        modules; the modules get the new parameters back."""
+        modules; the modules get the new parameters back.
+
+        Denormal floats (below 1.2e-38) count as 0 during these passes: Adam's moments of
+        tiny gradients made the update slower on HalfCheetah-v5 (``benchmarks/ppo_update.py
+        --denormals``). The flag is process-wide and torch has no getter for it, so it is set
+        back to off (torch's default) in a ``finally``, on an exception too: a library call
+        leaves a caller's arithmetic as it found it."""
         assert self.fast is not None
         fast = self.fast
         if not self._adam_loaded:
             fast.load_adam(self.optimizer)
             self._adam_loaded = True
         lr = self.optimizer.param_groups[0]["lr"]
-        # Denormal floats (below 1.2e-38) as 0 during the update: on HalfCheetah-v5 (Adam's
-        # moments of tiny gradients) they made it 15 to 25% slower. Only here, since the
-        # flag is process-wide and a library call should not change a caller's arithmetic.
-        # torch has no getter for the flag, so it is set back to off (the default).
         torch.set_flush_denormal(True)
         try:
-            return ppo_fast.ppo_epochs(fast, obs, actions, old_log_prob, adv, ret, old_values,
-                                       self.s, clip, lr, self.generator, n_epochs)
+            return ppo_fast.ppo_epochs(fast, data, self.s, clip, lr, self.generator, n_epochs)
         finally:
             torch.set_flush_denormal(False)
             fast.store()
@@ -142,44 +156,48 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
         super().load_checkpoint(tensors, state)
         self._adam_loaded = False  # the fast path reads Adam's state again at its next update
 
-    def _epochs(self, obs: torch.Tensor, actions: torch.Tensor, old_log_prob: torch.Tensor,
-                adv: torch.Tensor, ret: torch.Tensor, old_values: torch.Tensor, clip: float,
-                n_epochs: int) -> tuple[torch.Tensor, float, int]:
-        """The reference: ``n_epochs`` passes with autograd through the modules,
-        ``torch.optim.Adam``; (sums of the six losses and statistics, the sum of gradient
-        norms, gradient steps)."""
-        s, value = self.s, self.value
-        assert value is not None
-        m = len(obs)
+    def _epochs(self, data: RolloutTensors, clip: float, n_epochs: int) -> EpochStats:
+        """The reference: ``n_epochs`` passes of minibatch steps over ``data`` with autograd
+        through the modules and ``torch.optim.Adam``, until the target KL stops them
+        (``target_kl_exceeded``, after the step)."""
+        s = self.s
+        m = len(data)
         sums = torch.zeros(6)
         norms = 0.0
         steps = 0
+        stopped = False
         for _ in range(n_epochs):
             perm = torch.randperm(m, generator=self.generator)
             for start in range(0, m, s.batch_size):
-                idx = perm[start:start + s.batch_size]
-                o = obs[idx]
-                log_prob, entropy = self.policy.log_prob_entropy(o, actions[idx])
-                log_ratio = log_prob - old_log_prob[idx]
-                ratio = log_ratio.exp()
-                mb_advantages = adv[idx]
-                if s.normalize_advantage:
-                    mb_advantages = normalize(mb_advantages)
-                pg_loss = clipped_surrogate(ratio, mb_advantages, clip)
-                value_loss = clipped_value_loss(value(o), old_values[idx], ret[idx],
-                                                s.clip_range_vf)
-                entropy = entropy.mean()
-                loss = self.loss(pg_loss, value_loss, entropy)
+                mb = data.take(perm[start:start + s.batch_size])
+                loss, terms = self._minibatch_loss(mb, clip)
                 norms += self.step(loss)
                 steps += 1
-                with torch.no_grad():
-                    approx_kl = ((ratio - 1.0) - log_ratio).mean()
-                    clip_fraction = ((ratio - 1.0).abs() > clip).float().mean()
-                    sums += torch.stack([loss, pg_loss, value_loss, entropy, approx_kl,
-                                         clip_fraction])
-                if s.target_kl is not None and approx_kl.item() > 1.5 * s.target_kl:
+                sums += terms
+                stopped = target_kl_exceeded(terms[4], s.target_kl)
+                if stopped:
                     break
-            else:
-                continue
-            break  # the target KL was exceeded: no more epochs
-        return sums, norms, steps
+            if stopped:
+                break
+        return EpochStats(sums, norms, steps, stopped)
+
+    def _minibatch_loss(self, mb: RolloutTensors, clip: float
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """L on the minibatch ``mb``, and (L, L^CLIP, L^VF, entropy, approx_kl,
+        clip_fraction) (6,) without a graph."""
+        s, value = self.s, self.value
+        assert value is not None
+        log_prob, entropy = self.policy.log_prob_entropy(mb.obs, mb.actions)
+        log_ratio = log_prob - mb.old_log_prob
+        ratio = log_ratio.exp()
+        mb_advantages = normalize(mb.advantages) if s.normalize_advantage else mb.advantages
+        pg_loss = clipped_surrogate(ratio, mb_advantages, clip)
+        value_loss = clipped_value_loss(value(mb.obs), mb.old_values, mb.returns,
+                                        s.clip_range_vf)
+        entropy = entropy.mean()
+        loss = self.loss(pg_loss, value_loss, entropy)
+        with torch.no_grad():
+            approx_kl = ((ratio - 1.0) - log_ratio).mean()
+            clip_fraction = ((ratio - 1.0).abs() > clip).float().mean()
+            terms = torch.stack([loss, pg_loss, value_loss, entropy, approx_kl, clip_fraction])
+        return loss, terms
