@@ -123,8 +123,6 @@ def _not_a_plain_mlp(name: str, net: nn.Module, activation: type[nn.Module], n_i
     if type(net) is not nn.Sequential:
         return f"{name} is a {type(net).__name__}, not an nn.Sequential"
     modules = list(net)
-    if len(modules) % 2 == 0:
-        return f"{name} does not end with a Linear layer"
     width = n_in
     for i, m in enumerate(modules):
         want = nn.Linear if i % 2 == 0 else activation
@@ -135,6 +133,8 @@ def _not_a_plain_mlp(name: str, net: nn.Module, activation: type[nn.Module], n_i
             if m.bias is None or m.in_features != width:
                 return f"{name}'s layer {i} is not a Linear layer with a bias from {width} inputs"
             width = m.out_features
+    if len(modules) % 2 == 0:
+        return f"{name} does not end with a Linear layer"
     if width != n_out:
         return f"{name} has {width} outputs, not {n_out}"
     return None
