@@ -13,9 +13,8 @@ the first, while pi_old and V_old stay the rollout's), gradient-norm clipping, o
 linear annealing of lr and eps, and an optional early stop of the epochs once the
 approximate KL(pi_old || pi) exceeds 1.5 target_kl (after that minibatch's step, where
 Stable-Baselines3 stops before it: ``ppo_common.target_kl_exceeded``). The optional value
-clipping is
-Stable-Baselines3's: V is clipped to V_old +- clip_range_vf before the squared error (not
-the max of clipped and unclipped errors, as in baselines).
+clipping is Stable-Baselines3's: V is clipped to V_old +- clip_range_vf before the squared
+error (not the max of clipped and unclipped errors, as in baselines).
 
 Two paths take the same gradient steps: the autograd loop below (the reference) and, where
 the networks allow (``fast_update``; a Gaussian MLP policy with a separate critic of the

@@ -94,17 +94,18 @@ def unsupported_networks(policy: nn.Module, value: nn.Module | None) -> str | No
         return "the policy is not Gaussian"
     if not isinstance(value, ValueNetwork):
         return "no separate critic"
-    for net in (policy, value):
-        if type(net) not in (GaussianPolicy, ValueNetwork):
-            return f"{type(net).__name__} is a subclass, whose computation this path cannot know"
+    for module in (policy, value):
+        if type(module) not in (GaussianPolicy, ValueNetwork):
+            return (f"{type(module).__name__} is a subclass, whose computation this path "
+                    "cannot know")
     if {id(p) for p in policy.parameters()} & {id(p) for p in value.parameters()}:
         return "no separate critic: it shares the policy's trunk"
     activation = ACTIVATIONS.get(policy.activation)
     if activation is None:
         return f"activation {policy.activation!r}"
-    for name, net, sizes in (("the policy mean", policy.mean_net, (policy.obs_dim, policy.act_dim)),
-                             ("the critic", value.net, (policy.obs_dim, 1))):
-        why = _not_a_plain_mlp(name, net, activation, *sizes)
+    for name, net, n_out in (("the policy mean", policy.mean_net, policy.act_dim),
+                             ("the critic", value.net, 1)):
+        why = _not_a_plain_mlp(name, net, activation, policy.obs_dim, n_out)
         if why is not None:
             return why
     pl, vl = linears(policy.mean_net), linears(value.net)
