@@ -90,16 +90,10 @@ def unsupported_networks(policy: nn.Module, value: nn.Module | None) -> str | No
     LayerNorm, a wrapper, another activation in the critic or a subclass with its own
     ``forward`` is refused, never skipped.
     """
-    if not isinstance(policy, GaussianPolicy):
-        return "the policy is not Gaussian"
-    if not isinstance(value, ValueNetwork):
-        return "no separate critic"
-    for module in (policy, value):
-        if type(module) not in (GaussianPolicy, ValueNetwork):
-            return (f"{type(module).__name__} is a subclass, whose computation this path "
-                    "cannot know")
-    if {id(p) for p in policy.parameters()} & {id(p) for p in value.parameters()}:
-        return "no separate critic: it shares the policy's trunk"
+    why = _not_the_classes(policy, value)
+    if why is not None:
+        return why
+    assert isinstance(policy, GaussianPolicy) and isinstance(value, ValueNetwork)
     activation = ACTIVATIONS.get(policy.activation)
     if activation is None:
         return f"activation {policy.activation!r}"
@@ -114,6 +108,22 @@ def unsupported_networks(policy: nn.Module, value: nn.Module | None) -> str | No
     if any(p.dtype != torch.float32 or p.device.type != "cpu"
            for p in (*policy.parameters(), *value.parameters())):
         return "the parameters are not float32 on the CPU"
+    return None
+
+
+def _not_the_classes(policy: nn.Module, value: nn.Module | None) -> str | None:
+    """Why these are not exactly a GaussianPolicy and a ValueNetwork of its own (None: they
+    are)."""
+    if not isinstance(policy, GaussianPolicy):
+        return "the policy is not Gaussian"
+    if not isinstance(value, ValueNetwork):
+        return "no separate critic"
+    for module in (policy, value):
+        if type(module) not in (GaussianPolicy, ValueNetwork):
+            return (f"{type(module).__name__} is a subclass, whose computation this path "
+                    "cannot know")
+    if {id(p) for p in policy.parameters()} & {id(p) for p in value.parameters()}:
+        return "no separate critic: it shares the policy's trunk"
     return None
 
 
