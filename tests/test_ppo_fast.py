@@ -341,14 +341,16 @@ def test_updates_match_the_reference_path(overrides):
     batch = c_ref.steps(64)  # one batch for both
     for a in (ref, fast):
         a._used_before_batch = 2000
+    epochs_run = []
     for _ in range(2):  # the same batch twice: the second update starts from Adam's state
         m_ref, m_fast = ref.update(batch), fast.update(batch)
+        epochs_run.append(m_ref["epochs_run"])
         for k in m_ref:
             assert m_fast[k] == pytest.approx(m_ref[k], rel=1e-3, abs=1e-5), k
         for p, q in zip(ref.params, fast.params, strict=True):
             torch.testing.assert_close(q, p, rtol=1e-4, atol=2e-6)
     if overrides.get("target_kl"):
-        assert m_ref["epochs_run"] < 3  # the early stop happened, on both paths alike
+        assert min(epochs_run) < 3  # the early stop happened, on both paths alike
 
 
 def test_checkpoint_is_the_same_on_either_path_and_resumes():
@@ -454,6 +456,25 @@ def test_the_stopping_step_is_taken_then_no_more(fast, monkeypatch):
         taken = float(a.optimizer.state[a.params[0]]["step"])
     assert (stats.steps, stats.stopped, len(calls), taken) == (5, True, 5, 5)
     assert stats.sums[4] == pytest.approx(sum(calls), rel=1e-5)  # its KL counts
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_a_stop_on_an_epochs_last_minibatch_ends_the_update_with_recomputed_advantages(
+        fast, monkeypatch):
+    """recompute_advantages runs one pass at a time; a stop on the last minibatch of the
+    first pass (the 4th step of 4) ends the update there, as it does without it."""
+    a, collector = agent(fast, n_epochs=3, recompute_advantages=True, target_kl=0.01)
+    batch = collector.steps(64)  # 128 transitions: 4 minibatches of 32 a pass
+    calls = []
+
+    def stop_at_four(approx_kl, target_kl):
+        calls.append(1)
+        return len(calls) == 4
+
+    monkeypatch.setattr(ppo_fast if fast else ppo, "target_kl_exceeded", stop_at_four)
+    a._used_before_batch = 2000
+    metrics = a.update(batch)
+    assert (len(calls), metrics["epochs_run"]) == (4, 1.0)
 
 
 def test_epoch_stats_add_up():

@@ -102,8 +102,8 @@ class PPO(OnPolicyAlgorithm[PPOSettings]):
                     data = dataclasses.replace(data, advantages=adv, returns=ret)
                 passed = epochs(data, clip, 1)
                 stats += passed
-                if passed.stopped and passed.steps < per_epoch:
-                    break  # (a stop on an epoch's last minibatch does not: target_kl_exceeded)
+                if passed.stopped:
+                    break  # the target KL was exceeded: no more epochs
         names = ("loss", "pg_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
         steps = max(stats.steps, 1)
         means = (stats.sums / steps).tolist()

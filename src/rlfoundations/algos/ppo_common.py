@@ -69,10 +69,8 @@ def target_kl_exceeded(approx_kl: torch.Tensor, target_kl: float | None) -> bool
     (Schulman's k3 estimate of KL(pi_old || pi)), from the forward pass of the gradient step
     just taken, so of the policy before that step. The rule, on both paths: take the
     minibatch's step, then ask; once the answer is True the update takes no more steps (not
-    the rest of the epoch, nor any later epoch), and the step just taken counts in the
-    metrics. One exception, kept so that every number stays what it was: with
-    ``recompute_advantages`` (one pass at a time), a stop on an epoch's last minibatch does
-    not end the update, and the next epoch runs until the rule stops it again.
+    the rest of the epoch, nor any later epoch, with ``recompute_advantages`` too), and the
+    step just taken counts in the metrics.
 
     How it differs from Stable-Baselines3: SB3 computes the same estimate at the same point
     (before the optimizer step, with the same 1.5) but asks before stepping, so the minibatch
