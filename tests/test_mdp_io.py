@@ -80,6 +80,17 @@ def test_shipped_recycling_robot():
     ({"action_mask": [[1, 1], [1, 1]]}, r"field 'action_mask': expected an \(S, A\) list"),
     ({"grid": [2]}, r"field 'grid': expected \[rows, cols\], two positive integers, got \[2\]"),
     ({"name": 5}, r"field 'name': expected a string, got 5"),
+    ({"gamma": float("nan")}, r"field 'gamma': expected a number in \[0, 1\], got nan"),
+    ({"gamma": True}, r"field 'gamma': expected a number in \[0, 1\], got True"),
+    ({"transitions": [["a", "stay", "a", 1.0, 0.0], ["a", "go", "b", 1.0, float("inf")]]},
+     r"field 'transitions\[1\]': reward must be a finite number, got inf"),
+    ({"transitions": [["a", "stay", "a", 1.0, None]]},
+     r"field 'transitions\[0\]': reward must be a finite number, got None"),
+    ({"transitions": [[True, "stay", "a", 1.0]]},
+     r"field 'transitions\[0\]': state must be a name or an index, got True"),
+    ({"terminal": [1.5]}, r"field 'terminal': state must be a name or an index, got 1.5"),
+    ({"missing_mass": "x"}, r"field 'missing_mass': expected \"error\" or \"terminates\""),
+    ({"gamma": None, "gama": 0.9}, r"field 'gama': unknown field"),  # the typo is said first
 ])
 def test_malformed_fields(patch, pattern):
     doc = dict(BASE)
@@ -90,6 +101,22 @@ def test_malformed_fields(patch, pattern):
             doc[k] = v
     with pytest.raises(ValueError, match="^mdp.json: " + pattern):
         from_dict(doc, "mdp.json")
+
+
+def test_null_is_an_optional_field_left_out():
+    doc = dict(BASE, name=None, initial=None, terminal=None, action_mask=None, grid=None,
+               P=None, R=None)
+    m = from_dict(doc, "dir/robot.json")
+    assert m.name == "robot" and not m.terminal.any() and m.grid is None
+    np.testing.assert_allclose(m.R, from_dict(BASE).R)
+
+
+def test_names_and_indices_mix_and_match():
+    doc = dict(BASE, transitions=[[0, "stay", "a", 1.0, 0.0], ["a", 1, 1, 1.0, 1.0],
+                                  ["b", 0, "b", 1.0, 2.0], [1, "go", 0, 1.0, 0.0]])
+    m, ref = from_dict(doc), from_dict(BASE)
+    assert (m.P != ref.P).nnz == 0
+    np.testing.assert_array_equal(m.R, ref.R)
 
 
 def test_missing_R_and_model_errors_name_the_file():

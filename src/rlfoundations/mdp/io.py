@@ -18,30 +18,159 @@
       "missing_mass": "terminates"            optional: rows of P may sum to less than 1,
     }                                         the rest ends the episode (default "error")
 
-A malformed file raises ValueError with one line naming the file and the field; so do a
-file that is not UTF-8, one nested too deeply for the parser, and sizes that cannot fit
-(checked before anything is allocated: at most ``MAX_ENTRIES`` state-action pairs, and
-``MAX_ENTRIES`` entries for a dense "P").
+Reading a file takes two steps. :class:`MDPFile`, a pydantic model, checks each field on its
+own (its type, its range, unique names), as the settings are checked (``settings.validate``);
+then :func:`from_dict` applies the rules that tie fields together (indices within the states
+and actions, array shapes (S, A), one of "transitions" and "P") and builds the
+:class:`TabularMDP`. A malformed file raises ValueError with one line naming the file and the
+field; so do a file that is not UTF-8, one nested too deeply for the parser, and sizes that
+cannot fit (checked before anything is allocated: at most ``MAX_ENTRIES`` state-action pairs,
+and ``MAX_ENTRIES`` entries for a dense "P").
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
+from annotated_types import Ge, Interval, MinLen
+from pydantic import (
+    AllowInfNan,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    PlainValidator,
+    Strict,
+    StrictBool,
+    StrictInt,
+    StrictStr,
+    Tag,
+    ValidationError,
+    WrapValidator,
+)
+from pydantic_core import PydanticCustomError
 
 from .model import TabularMDP
 
 MAX_ENTRIES = 50_000_000  # S * A (and A * S * S for a dense P): 400 MB per float64 array
 MAX_FILE_BYTES = 1 << 30  # 1 GiB of JSON
 
-FIELDS = {"name", "gamma", "states", "actions", "transitions", "P", "R", "initial",
-          "terminal", "action_mask", "grid", "format", "description", "missing_mass"}
+_MESSAGE = "mdp_field"  # pydantic's error type for the messages written here
+
+
+def _says(message: str) -> WrapValidator:
+    """Phrase a failed check of this value as ``message, got VALUE``.
+
+    The innermost ``_says`` phrases an error: a message already written by one deeper
+    in the value (a row of "transitions") passes through unchanged.
+    """
+    def wrap(value: Any, handler: Any) -> Any:
+        try:
+            return handler(value)
+        except ValidationError as exc:
+            if exc.errors()[0]["type"] == _MESSAGE:
+                raise
+            raise _message(f"{message}, got {value!r}") from None
+    return WrapValidator(wrap)
+
+
+def _message(text: str, entry: int | None = None) -> PydanticCustomError:
+    """A message written here; ``entry``: the position of the bad entry of "transitions"."""
+    return PydanticCustomError(_MESSAGE, "{text}", {"text": text, "entry": entry})
+
+
+class Labels(NamedTuple):
+    """"states" or "actions": how many, and their names (None when the file gives a count)."""
+
+    size: int
+    names: list[str] | None
+
+
+def _labels(value: Any) -> Labels:
+    if isinstance(value, bool) or value is None:
+        raise _message(f"expected a list of names or a positive count, got {value!r}")
+    if isinstance(value, int):
+        if value < 1:
+            raise _message(f"expected a positive count, got {value}")
+        return Labels(value, None)
+    if isinstance(value, list) and value and all(isinstance(x, str) for x in value):
+        if len(set(value)) != len(value):
+            raise _message("names must be unique")
+        return Labels(len(value), list(value))
+    raise _message(f"expected a non-empty list of names or a positive count, got {value!r}")
+
+
+Number = Annotated[float, Strict(), AllowInfNan(False)]  # an int or a float, finite; no bool
+Ref = StrictStr | StrictInt  # a state or an action: its name or its index
+PositiveInt = Annotated[StrictInt, Ge(1)]
+
+
+def _entry_length(entry: Any) -> str | None:
+    return str(len(entry)) if isinstance(entry, list | tuple) else None
+
+
+# One entry of "transitions": [s, a, s', P(s'|s,a)] or [s, a, s', P(s'|s,a), R(s,a,s')].
+Transition = Annotated[Annotated[tuple[Ref, Ref, Ref, Number], Tag("4")]
+                       | Annotated[tuple[Ref, Ref, Ref, Number, Number], Tag("5")],
+                       Discriminator(_entry_length)]
+_ENTRY_RULES = ("state must be a name or an index", "action must be a name or an index",
+                "state must be a name or an index", "probability must be a finite number",
+                "reward must be a finite number")
+
+
+def _phrase_transitions(value: Any, handler: Any) -> Any:
+    """Check "transitions" (in pydantic's core, no Python per entry but its length); phrase
+    a failure, naming the first bad entry by its position."""
+    try:
+        return handler(value)
+    except ValidationError as exc:
+        if not isinstance(value, list) or not value:
+            raise _message("expected a non-empty list of [s, a, s', prob(, reward)], "
+                           f"got {value!r}") from None
+        # where: (the entry's position,) or (its position, its length, the bad item's, ...)
+        where = exc.errors()[0]["loc"]
+        position = int(where[0])
+        entry = value[position]
+        if len(where) < 3:
+            raise _message(f"expected [s, a, s', prob] or [s, a, s', prob, reward], "
+                           f"got {entry!r}", entry=position) from None
+        item = int(where[2])
+        raise _message(f"{_ENTRY_RULES[item]}, got {entry[item]!r}", entry=position) from None
+
+
+class MDPFile(BaseModel):
+    """The fields of an MDP file, each checked on its own (see the module docstring).
+
+    An optional field given as null is the same as one left out. "P", "R" and "initial"
+    stay as given: their shapes depend on S and A, and numpy reads a large nested list faster
+    than a per-entry check would.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    gamma: Annotated[float, Strict(), Interval(ge=0, le=1), _says("expected a number in [0, 1]")]
+    states: Annotated[Labels, PlainValidator(_labels)]
+    actions: Annotated[Labels, PlainValidator(_labels)]
+    transitions: Annotated[list[Transition], MinLen(1),
+                           WrapValidator(_phrase_transitions)] | None = None
+    P: Any = None
+    R: Any = None
+    initial: Any = None
+    terminal: Annotated[list[Annotated[Ref, _says("state must be a name or an index")]],
+                        _says("expected a list of states")] | None = None
+    action_mask: Annotated[list[list[StrictBool]],
+                           _says("expected an (S, A) list of lists of true/false")] | None = None
+    grid: Annotated[tuple[PositiveInt, PositiveInt],
+                    _says("expected [rows, cols], two positive integers")] | None = None
+    name: Annotated[StrictStr, _says("expected a string")] | None = None
+    missing_mass: Annotated[Literal["error", "terminates"],
+                            _says('expected "error" or "terminates"')] = "error"
+    format: Any = None
+    description: Any = None
 
 
 class _Err:
@@ -52,30 +181,120 @@ class _Err:
         return ValueError(f"{self.where}: field {field!r}: {msg}")
 
 
-def _labels(value: Any, field: str, err: _Err) -> tuple[int, list[str] | None]:
-    if isinstance(value, bool) or value is None:
-        raise err(field, f"expected a list of names or a positive count, got {value!r}")
-    if isinstance(value, int):
-        if value < 1:
-            raise err(field, f"expected a positive count, got {value}")
-        return value, None
-    if isinstance(value, list) and value and all(isinstance(x, str) for x in value):
-        if len(set(value)) != len(value):
-            raise err(field, "names must be unique")
-        return len(value), list(value)
-    raise err(field, f"expected a non-empty list of names or a positive count, got {value!r}")
+# An unknown field (often a typo) is said first: it explains a "missing" one.
+_SAID_FIRST = {"extra_forbidden": 0, "missing": 1}
 
 
-def _index(x: Any, names: list[str] | None, n: int, field: str, what: str, err: _Err) -> int:
-    if isinstance(x, str):
-        if names is None or x not in names:
-            raise err(field, f"unknown {what} {x!r}")
-        return names.index(x)
-    if isinstance(x, int) and not isinstance(x, bool):
-        if not 0 <= x < n:
-            raise err(field, f"{what} index {x} is out of range 0..{n - 1}")
-        return x
-    raise err(field, f"{what} must be a name or an index, got {x!r}")
+def read_fields(doc: Any, where: str = "<dict>") -> MDPFile:
+    """``doc`` checked field by field; the first error as one line naming ``where`` and the
+    field (an entry of "transitions" by its position: ``transitions[3]``)."""
+    if not isinstance(doc, dict):
+        raise ValueError(f"{where}: expected a JSON object at the top level")
+    try:
+        return MDPFile.model_validate(doc)
+    except ValidationError as exc:
+        error = min(exc.errors(), key=lambda e: _SAID_FIRST.get(e["type"], 2))
+    entry = error.get("ctx", {}).get("entry")
+    field = str(error["loc"][0]) if entry is None else f"transitions[{entry}]"
+    if error["type"] == "extra_forbidden":
+        msg = f"unknown field; valid fields: {', '.join(sorted(MDPFile.model_fields))}"
+    elif error["type"] == "missing":
+        msg = "missing (required)"
+    else:
+        msg = error["msg"]
+    raise _Err(where)(field, msg)
+
+
+def from_dict(doc: Any, where: str = "<dict>") -> TabularMDP:
+    """Build a TabularMDP from the parsed JSON document ``doc`` (see the module docstring)."""
+    fields = read_fields(doc, where)
+    err = _Err(where)
+    S, A = fields.states.size, fields.actions.size
+    _check_sizes(fields, err)
+    P, R = _dynamics(fields, err)
+    initial = None if fields.initial is None else _array(fields.initial, (S,), "initial", err)
+    terminal = None
+    if fields.terminal is not None:
+        terminal = _indices(fields.terminal, fields.states, "state", "terminal", err)
+    mask = None
+    if fields.action_mask is not None:
+        mask = _array(fields.action_mask, (S, A), "action_mask", err, dtype=bool)
+    try:
+        return TabularMDP(P, R, fields.gamma, initial=initial, state_names=fields.states.names,
+                          action_names=fields.actions.names, terminal=terminal,
+                          action_mask=mask, grid=fields.grid,
+                          name=Path(where).stem if fields.name is None else fields.name,
+                          missing_mass=fields.missing_mass)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def _check_sizes(fields: MDPFile, err: _Err) -> None:
+    """Refuse sizes that cannot fit before allocating (R, Q and the CSR index are S * A), and a
+    file that gives both or neither of "transitions" and "P"."""
+    S, A = fields.states.size, fields.actions.size
+    if S * A > MAX_ENTRIES:
+        raise err("states", f"{S} states x {A} actions = {S * A:,} state-action pairs is "
+                  f"more than this reads ({MAX_ENTRIES:,})")
+    if fields.P is not None and A * S * S > MAX_ENTRIES:
+        raise err("P", f"a dense P of {A} x {S} x {S} = {A * S * S:,} entries is more than "
+                  f"this reads ({MAX_ENTRIES:,}); give sparse 'transitions' instead")
+    if (fields.transitions is None) == (fields.P is None):
+        raise err("transitions", "give exactly one of 'transitions' or 'P'")
+
+
+def _dynamics(fields: MDPFile, err: _Err) -> tuple[Any, np.ndarray]:
+    """P (dense (A, S, S) or stacked CSR (S*A, S)) and R (S, A), from "P" or "transitions" and
+    from "R" or the transitions' rewards (exactly one of each)."""
+    S, A = fields.states.size, fields.actions.size
+    if fields.transitions is None:
+        P: Any = _array(fields.P, (A, S, S), "P", err)
+        rewards = None
+    else:
+        P, rewards = _read_transitions(fields.transitions, fields.states, fields.actions, err)
+    if rewards is not None:
+        if fields.R is not None:
+            raise err("R", "rewards are already in 'transitions' (5th entry); give one")
+        return P, rewards
+    if fields.R is None:
+        raise err("R", "missing: give R (S, A) or rewards as the 5th entry of transitions")
+    return P, _array(fields.R, (S, A), "R", err)
+
+
+def _read_transitions(entries: list[Transition], states: Labels, actions: Labels,
+                      err: _Err) -> tuple[sp.csr_matrix, np.ndarray | None]:
+    """P as a stacked CSR (S*A, S), row s*A + a holding P(.|s,a), and, when the entries carry
+    rewards, R(s,a) = sum_s' P(s'|s,a) R(s,a,s') (S, A); None when they do not."""
+    n = len(entries[0])
+    for i, entry in enumerate(entries):
+        if len(entry) != n:
+            raise err(f"transitions[{i}]", "every transition must have 4 entries, or every one 5")
+    field = "transitions[{}]"
+    s = _indices([entry[0] for entry in entries], states, "state", field, err)
+    a = _indices([entry[1] for entry in entries], actions, "action", field, err)
+    next_s = _indices([entry[2] for entry in entries], states, "state", field, err)
+    prob = np.array([entry[3] for entry in entries])
+    S, A = states.size, actions.size
+    P = sp.csr_matrix((prob, (s * A + a, next_s)), shape=(S * A, S))
+    if n == 4:
+        return P, None
+    reward = np.array([entry[4] for entry in entries])  # type: ignore[misc]
+    return P, np.bincount(s * A + a, weights=prob * reward, minlength=S * A).reshape(S, A)
+
+
+def _indices(refs: list[Any], labels: Labels, what: str, field: str, err: _Err) -> np.ndarray:
+    """The indices of ``refs`` (names or indices of states or actions); an error names
+    ``field``, with the entry's position in place of ``{}`` where it has one."""
+    n = labels.size
+    lookup = {name: i for i, name in enumerate(labels.names or ())}
+    out = np.array([lookup.get(ref, -1) if isinstance(ref, str) else ref if 0 <= ref < n else -1
+                    for ref in refs], dtype=np.int64)
+    bad = np.flatnonzero(out < 0)
+    if bad.size:
+        i, ref = int(bad[0]), refs[bad[0]]
+        raise err(field.format(i), f"unknown {what} {ref!r}" if isinstance(ref, str) else
+                  f"{what} index {ref} is out of range 0..{n - 1}")
+    return out
 
 
 def _array(value: Any, shape: tuple[int, ...], field: str, err: _Err, dtype=np.float64):
@@ -86,109 +305,6 @@ def _array(value: Any, shape: tuple[int, ...], field: str, err: _Err, dtype=np.f
     if arr.shape != shape:
         raise err(field, f"expected shape {shape}, got {arr.shape}")
     return arr
-
-
-def from_dict(doc: Any, where: str = "<dict>") -> TabularMDP:
-    """Build a TabularMDP from the parsed JSON document ``doc`` (see the module docstring)."""
-    err = _Err(where)
-    if not isinstance(doc, dict):
-        raise ValueError(f"{where}: expected a JSON object at the top level")
-    unknown = sorted(set(doc) - FIELDS)
-    if unknown:
-        raise err(unknown[0], f"unknown field; valid fields: {', '.join(sorted(FIELDS))}")
-    for key in ("gamma", "states", "actions"):
-        if key not in doc:
-            raise err(key, "missing (required)")
-    g = doc["gamma"]
-    if isinstance(g, bool) or not isinstance(g, int | float) or not 0 <= g <= 1:
-        raise err("gamma", f"expected a number in [0, 1], got {g!r}")
-    S, states = _labels(doc["states"], "states", err)
-    A, actions = _labels(doc["actions"], "actions", err)
-    if S * A > MAX_ENTRIES:  # refuse before allocating (R, Q, the CSR index are S * A)
-        raise err("states", f"{S} states x {A} actions = {S * A:,} state-action pairs is "
-                  f"more than this reads ({MAX_ENTRIES:,})")
-    if "P" in doc and A * S * S > MAX_ENTRIES:
-        raise err("P", f"a dense P of {A} x {S} x {S} = {A * S * S:,} entries is more than "
-                  f"this reads ({MAX_ENTRIES:,}); give sparse 'transitions' instead")
-    has_t, has_p = "transitions" in doc, "P" in doc
-    if has_t == has_p:
-        raise err("transitions", "give exactly one of 'transitions' or 'P'")
-    R3 = None
-    if has_p:
-        P: Any = _array(doc["P"], (A, S, S), "P", err)
-    else:
-        rows = doc["transitions"]
-        if not isinstance(rows, list) or not rows:
-            raise err("transitions", "expected a non-empty list of [s, a, s', prob(, reward)]")
-        ss, aa, nn, pp, rr = [], [], [], [], []
-        with_r = None
-        for i, t in enumerate(rows):  # the file is a list of entries: read each once
-            f = f"transitions[{i}]"
-            if not isinstance(t, list) or len(t) not in (4, 5):
-                raise err(f, f"expected [s, a, s', prob] or [s, a, s', prob, reward], got {t!r}")
-            if with_r is None:
-                with_r = len(t) == 5
-            elif with_r != (len(t) == 5):
-                raise err(f, "every transition must have 4 entries, or every one 5")
-            ss.append(_index(t[0], states, S, f, "state", err))
-            aa.append(_index(t[1], actions, A, f, "action", err))
-            nn.append(_index(t[2], states, S, f, "state", err))
-            for k, what in ((3, "probability"), (4, "reward")) if with_r else ((3, "probability"),):
-                v = t[k]
-                if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                    raise err(f, f"{what} must be a finite number, got {v!r}")
-            pp.append(float(t[3]))
-            rr.append(float(t[4]) if with_r else 0.0)
-        s, a, n = np.array(ss), np.array(aa), np.array(nn)
-        P = sp.csr_matrix((np.array(pp), (s * A + a, n)), shape=(S * A, S))
-        if with_r:
-            if "R" in doc:
-                raise err("R", "rewards are already in 'transitions' (5th entry); give one")
-            prob = np.array(pp)
-            R3 = np.bincount(s * A + a, weights=prob * np.array(rr), minlength=S * A)
-            R3 = R3.reshape(S, A)
-    if R3 is not None:
-        R = R3
-    elif "R" in doc:
-        R = _array(doc["R"], (S, A), "R", err)
-    else:
-        raise err("R", "missing: give R (S, A) or rewards as the 5th entry of transitions")
-    initial = None
-    if "initial" in doc:
-        initial = _array(doc["initial"], (S,), "initial", err)
-    terminal = None
-    if "terminal" in doc:
-        t = doc["terminal"]
-        if not isinstance(t, list):
-            raise err("terminal", f"expected a list of states, got {t!r}")
-        terminal = np.array([_index(x, states, S, "terminal", "state", err) for x in t],
-                            dtype=np.int64)
-    mask = None
-    if "action_mask" in doc:
-        m = doc["action_mask"]
-        ok = isinstance(m, list) and all(isinstance(r, list) and
-                                         all(isinstance(x, bool) for x in r) for r in m)
-        if not ok:
-            raise err("action_mask", "expected an (S, A) list of lists of true/false")
-        mask = _array(m, (S, A), "action_mask", err, dtype=bool)
-    grid = doc.get("grid")
-    if grid is not None and not (isinstance(grid, list) and len(grid) == 2 and
-                                 all(isinstance(x, int) and not isinstance(x, bool) and x >= 1
-                                     for x in grid)):
-        raise err("grid", f"expected [rows, cols], two positive integers, got {grid!r}")
-    name = doc.get("name", Path(where).stem)
-    if not isinstance(name, str):
-        raise err("name", f"expected a string, got {name!r}")
-    missing = doc.get("missing_mass", "error")
-    if missing not in ("error", "terminates"):
-        raise err("missing_mass", f"expected \"error\" or \"terminates\", got {missing!r}")
-    try:
-        return TabularMDP(P, R, float(g), initial=initial, state_names=states,
-                          action_names=actions, terminal=terminal, action_mask=mask,
-                          grid=None if grid is None else tuple(grid), name=name,
-                          missing_mass=missing)
-    except ValueError as exc:
-        raise ValueError(f"{where}: {exc}") from None
 
 
 def load_json(path: str | os.PathLike) -> TabularMDP:
