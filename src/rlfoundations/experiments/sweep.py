@@ -313,81 +313,106 @@ class _Worker:
 
 
 def _run_local(jobs: list[Job], todo: list[int], workers: int, record: Record, bar) -> None:
-    import multiprocessing as mp
-    from multiprocessing.connection import wait
-
-    ctx = mp.get_context("spawn")  # spawn, not fork: torch and forked threads do not mix
-    queue, tries = deque(todo), dict.fromkeys(todo, 0)
-    pool: list[_Worker] = []
-
-    def finish(w: _Worker, result: dict) -> None:
-        assert w.job is not None
-        record(w.job, result)
-        bar.advance()
-        w.job = None
-
-    def collect(ready: list) -> None:
-        for w in [w for w in pool if w.job is not None]:
-            if w.conn in ready or w.proc.sentinel in ready:
-                try:
-                    finish(w, w.conn.recv())
-                    continue
-                except (EOFError, OSError):
-                    pass
-                w.proc.join(5.0)  # the worker died running its job
-                assert w.job is not None
-                i, w.job = w.job, None
-                pool.remove(w)
-                w.stop(0)
-                tries[i] += 1
-                if tries[i] >= MAX_TRIES:
-                    record(i, _failed(jobs[i], f"the worker process died {tries[i]} times "
-                                      f"running this job (last exit code {w.proc.exitcode})"))
-                    bar.advance()
-                else:
-                    queue.appendleft(i)
-
+    pool = _LocalPool(jobs, todo, workers, record, bar)
     try:
-        while queue or any(w.job is not None for w in pool):
-            pool[:] = [w for w in pool if w.proc.is_alive() or w.job is not None]
-            while queue and sum(w.job is not None for w in pool) < workers:
-                idle = [w for w in pool if w.job is None]
-                w = idle[0] if idle else _Worker(ctx)
-                if not idle:
-                    pool.append(w)
-                w.job = queue.popleft()
-                w.conn.send(jobs[w.job])
-            busy = [w for w in pool if w.job is not None]
+        pool.run()
+    except KeyboardInterrupt:
+        pool.drain()
+        raise
+    finally:
+        pool.close()
+
+
+class _LocalPool:
+    """Worker processes running the jobs ``todo``: hand out the queue, collect results,
+    retry the job of a worker that died (up to ``MAX_TRIES`` runs), drain on Ctrl-C."""
+
+    def __init__(self, jobs: list[Job], todo: list[int], workers: int, record: Record,
+                 bar) -> None:
+        import multiprocessing as mp
+
+        self.ctx = mp.get_context("spawn")  # spawn, not fork: torch and forked threads do not mix
+        self.jobs, self.workers, self.record, self.bar = jobs, workers, record, bar
+        self.queue, self.tries = deque(todo), dict.fromkeys(todo, 0)
+        self.pool: list[_Worker] = []
+
+    def busy(self) -> list[_Worker]:
+        return [w for w in self.pool if w.job is not None]
+
+    def run(self) -> None:
+        while self.queue or self.busy():
+            self.hand_out()
             # A timeout, so that a Ctrl-C is seen even when the kernel hands the SIGINT to
             # another thread (rich's, torch's): Python then only flags the main thread, which
             # would sleep on in the poll until a job ended.
-            collect(wait([x for w in busy for x in (w.conn, w.proc.sentinel)],
-                         timeout=POLL_S))
-    except KeyboardInterrupt:
-        # No new job starts. The running ones get SIGINT (a terminal's Ctrl-C has sent it
-        # already; their handler ignores the second), save, and send their results.
-        busy = [w for w in pool if w.job is not None]
-        for w in busy:
+            for w in self.ready(timeout=POLL_S):
+                try:
+                    self.finish(w, w.conn.recv())
+                except (EOFError, OSError):
+                    self.retry(w)
+
+    def hand_out(self) -> None:
+        """Queued jobs to idle workers (new ones when none is idle), ``workers`` at a time."""
+        self.pool[:] = [w for w in self.pool if w.proc.is_alive() or w.job is not None]
+        while self.queue and len(self.busy()) < self.workers:
+            idle = [w for w in self.pool if w.job is None]
+            w = idle[0] if idle else _Worker(self.ctx)
+            if not idle:
+                self.pool.append(w)
+            w.job = self.queue.popleft()
+            w.conn.send(self.jobs[w.job])
+
+    def ready(self, timeout: float) -> list[_Worker]:
+        """The busy workers that sent a result or died, waiting up to ``timeout`` seconds."""
+        from multiprocessing.connection import wait
+
+        busy = self.busy()
+        ready = wait([x for w in busy for x in (w.conn, w.proc.sentinel)], timeout=timeout)
+        return [w for w in busy if w.conn in ready or w.proc.sentinel in ready]
+
+    def finish(self, w: _Worker, result: dict) -> None:
+        assert w.job is not None
+        self.record(w.job, result)
+        self.bar.advance()
+        w.job = None
+
+    def retry(self, w: _Worker) -> None:
+        """``w`` died running its job: the job goes back to the front of the queue, or is
+        recorded as failed after ``MAX_TRIES`` runs."""
+        w.proc.join(5.0)
+        assert w.job is not None
+        i, w.job = w.job, None
+        self.pool.remove(w)
+        w.stop(0)
+        self.tries[i] += 1
+        if self.tries[i] >= MAX_TRIES:
+            self.record(i, _failed(self.jobs[i], f"the worker process died {self.tries[i]} "
+                                   f"times running this job (last exit code {w.proc.exitcode})"))
+            self.bar.advance()
+        else:
+            self.queue.appendleft(i)
+
+    def drain(self) -> None:
+        """After a Ctrl-C: no new job starts. The running ones get SIGINT (a terminal's Ctrl-C
+        has sent it already; their handler ignores the second), save, and send their results,
+        for up to ``GRACE_S`` seconds."""
+        for w in self.busy():
             if w.proc.is_alive() and w.proc.pid is not None:
                 os.kill(w.proc.pid, signal.SIGINT)
         deadline = time.monotonic() + GRACE_S
         old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # let them finish saving
         try:
-            while any(w.job is not None for w in pool) and time.monotonic() < deadline:
-                busy = [w for w in pool if w.job is not None]
-                ready = wait([x for w in busy for x in (w.conn, w.proc.sentinel)],
-                             timeout=deadline - time.monotonic())
-                for w in busy:
-                    if w.conn in ready or w.proc.sentinel in ready:
-                        try:
-                            finish(w, w.conn.recv())
-                        except (EOFError, OSError):
-                            w.job = None
+            while self.busy() and time.monotonic() < deadline:
+                for w in self.ready(timeout=deadline - time.monotonic()):
+                    try:
+                        self.finish(w, w.conn.recv())
+                    except (EOFError, OSError):
+                        w.job = None
         finally:
             signal.signal(signal.SIGINT, old)
-        raise
-    finally:
-        for w in pool:
+
+    def close(self) -> None:
+        for w in self.pool:
             w.stop(10.0)
 
 
