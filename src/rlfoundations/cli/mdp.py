@@ -97,16 +97,23 @@ def _solve(s: SolveSettings):
                                           max_iter=100_000 if s.iterations is None
                                           else s.iterations)
     else:
-        if s.policy == "uniform":
-            pi = M.uniform_policy(model.q_mask)
-        else:
-            Qstar = M.value_iteration(model, tol=s.tol).Q
-            pi = (M.greedy_policy(Qstar) if s.policy == "greedy"
-                  else M.softmax_policy(Qstar, s.temperature))
-        iterative = s.iterations is not None or s.show_trace
-        res = M.policy_evaluation(model, pi, method="iterative" if iterative else "exact",
-                                  tol=s.tol, iterations=s.iterations, trace=s.show_trace)
+        res = _evaluate(model, s)
     return model, res
+
+
+def _evaluate(model, s: SolveSettings):
+    """V^pi and Q^pi of --policy: exactly, or by sweeps with --iterations or --show-trace."""
+    from rlfoundations import mdp as M
+
+    if s.policy == "uniform":
+        pi = M.uniform_policy(model.q_mask)
+    else:
+        Qstar = M.value_iteration(model, tol=s.tol).Q
+        pi = (M.greedy_policy(Qstar) if s.policy == "greedy"
+              else M.softmax_policy(Qstar, s.temperature))
+    iterative = s.iterations is not None or s.show_trace
+    return M.policy_evaluation(model, pi, method="iterative" if iterative else "exact",
+                               tol=s.tol, iterations=s.iterations, trace=s.show_trace)
 
 
 def _finite(x: np.ndarray) -> list:
@@ -148,63 +155,92 @@ def _policy_text(model, pi_row: np.ndarray) -> str:
 
 def _print_human(model, res, s: SolveSettings) -> None:
     from rich.console import Console
-    from rich.table import Table
 
     con = Console()
+    con.print(_headline(model, res, s))
+    tables = _grid_tables(model, res) if model.grid is not None else [_state_table(model, res)]
+    if s.show_trace and res.trace is not None:
+        tables.append(_trace_table(model, res))
+    for t in tables:
+        con.print(t)
+
+
+def _headline(model, res, s: SolveSettings) -> str:
+    """The MDP, the method, its iterations, residual and bound, in one line."""
     bound = f"{res.bound:.3g}" if math.isfinite(res.bound) else (
         "none (gamma = 1)" if model.gamma == 1 else "none")
     target = "V^pi" if res.method.startswith("evaluate") else "V*"
-    con.print(f"[bold]{model.name}[/]: S={model.S}, A={model.A}, gamma={model.gamma:g}; "
-              f"{res.method}: {res.iterations} iteration(s), residual ||TV - V|| = "
-              f"{res.residual:.3g}, bound on ||V - {target}|| = {bound}"
-              + ("" if res.converged or s.iterations is not None else "  [red](not converged)"))
-    if model.grid is not None:
-        rows, cols = model.grid
-        for title, cell in (("V", lambda i: f"{res.V[i]:.3f}"),
-                            ("policy", lambda i: "·" if model.terminal[i]
-                             else _policy_text(model, res.policy[i]))):
-            t = Table(title=f"{title} on the {rows}x{cols} grid", show_header=False,
-                      show_lines=True)
-            for _ in range(cols):
-                t.add_column(justify="center")
-            for r in range(rows):
-                t.add_row(*[cell(r * cols + c) for c in range(cols)])
-            con.print(t)
-    if model.grid is None:
-        names = model.states()
-        small = model.S <= SMALL and model.A <= 6
-        t = Table(title="V and policy" + (", Q and A" if small else ""))
-        t.add_column("state")
-        t.add_column("V", justify="right")
-        t.add_column("policy")
+    return (f"[bold]{model.name}[/]: S={model.S}, A={model.A}, gamma={model.gamma:g}; "
+            f"{res.method}: {res.iterations} iteration(s), residual ||TV - V|| = "
+            f"{res.residual:.3g}, bound on ||V - {target}|| = {bound}"
+            + ("" if res.converged or s.iterations is not None else "  [red](not converged)"))
+
+
+def _grid_tables(model, res) -> list:
+    """V and the policy, each drawn on the MDP's grid."""
+    from rich.table import Table
+
+    rows, cols = model.grid
+    tables = []
+    for title, cell in (("V", lambda i: f"{res.V[i]:.3f}"),
+                        ("policy", lambda i: "·" if model.terminal[i]
+                         else _policy_text(model, res.policy[i]))):
+        t = Table(title=f"{title} on the {rows}x{cols} grid", show_header=False,
+                  show_lines=True)
+        for _ in range(cols):
+            t.add_column(justify="center")
+        for r in range(rows):
+            t.add_row(*[cell(r * cols + c) for c in range(cols)])
+        tables.append(t)
+    return tables
+
+
+def _shown_states(model) -> range:
+    """The states a table shows: all of them up to 60, else the first 50."""
+    return range(model.S) if model.S <= 60 else range(50)
+
+
+def _state_table(model, res):
+    """A row per state: V and the policy, and Q and A for a small MDP."""
+    from rich.table import Table
+
+    small = model.S <= SMALL and model.A <= 6
+    t = Table(title="V and policy" + (", Q and A" if small else ""))
+    t.add_column("state")
+    t.add_column("V", justify="right")
+    t.add_column("policy")
+    if small:
+        for a in model.actions():
+            t.add_column(f"Q({a})", justify="right")
+        for a in model.actions():
+            t.add_column(f"A({a})", justify="right")
+    names = model.states()
+    for i in _shown_states(model):
+        row = [names[i], f"{res.V[i]:.4f}",
+               "terminal" if model.terminal[i] else _policy_text(model, res.policy[i])]
         if small:
-            for a in model.actions():
-                t.add_column(f"Q({a})", justify="right")
-            for a in model.actions():
-                t.add_column(f"A({a})", justify="right")
-        shown = range(model.S) if model.S <= 60 else list(range(50))
-        Adv = res.A
-        for i in shown:
-            row = [names[i], f"{res.V[i]:.4f}",
-                   "terminal" if model.terminal[i] else _policy_text(model, res.policy[i])]
-            if small:
-                row += [_fmt(x) for x in res.Q[i]] + [_fmt(x) for x in Adv[i]]
-            t.add_row(*row)
-        if model.S > 60:
-            t.caption = f"first 50 of {model.S} states; --json prints all"
-        con.print(t)
-    if s.show_trace and res.trace is not None:
-        K = res.trace.shape[0] - 1
-        cols_k = list(range(1, K + 1))
-        if K > 12:
-            cols_k = cols_k[:6] + cols_k[-5:]
-        t = Table(title=f"trace: V_k(s) for k = 1..{K}  (V_0 = 0)")
-        t.add_column("state")
-        for k in cols_k:
-            t.add_column(f"V_{k}", justify="right")
-        for i in (range(model.S) if model.S <= 60 else range(50)):
-            t.add_row(model.states()[i], *[f"{res.trace[k, i]:.4f}" for k in cols_k])
-        con.print(t)
+            row += [_fmt(x) for x in res.Q[i]] + [_fmt(x) for x in res.A[i]]
+        t.add_row(*row)
+    if model.S > 60:
+        t.caption = f"first 50 of {model.S} states; --json prints all"
+    return t
+
+
+def _trace_table(model, res):
+    """V_k(s) for k = 1..K, a column each (the first 6 and the last 5 when K > 12)."""
+    from rich.table import Table
+
+    K = res.trace.shape[0] - 1
+    cols_k = list(range(1, K + 1))
+    if K > 12:
+        cols_k = cols_k[:6] + cols_k[-5:]
+    t = Table(title=f"trace: V_k(s) for k = 1..{K}  (V_0 = 0)")
+    t.add_column("state")
+    for k in cols_k:
+        t.add_column(f"V_{k}", justify="right")
+    for i in _shown_states(model):
+        t.add_row(model.states()[i], *[f"{res.trace[k, i]:.4f}" for k in cols_k])
+    return t
 
 
 def solve_main(argv: list[str], prog: str) -> int:
