@@ -198,12 +198,34 @@ def _pairs(items: list[str], flag: str) -> dict[str, str]:
 
 
 def sweep_main(argv: list[str], prog: str) -> int:
-    from rlfoundations.experiments.sweep import grid, label_of, make_jobs, run_jobs, status_of
+    from rlfoundations.experiments.sweep import grid, make_jobs, run_jobs, status_of
     from rlfoundations.trainer import settings_for
 
     s = check(tyro.cli(SweepSettings, args=argv, prog=prog))
+    common = {k: _value(v) for k, v in _pairs(s.set, "--set").items()}
+    configs = grid(_grid_axes(s.grid))
+    jobs = make_jobs(s.algo, configs, range(s.seeds), s.out, common)  # names checked here
+    for config in configs:  # fail before starting anything: every setting is checked here
+        settings_for(s.algo, **common, **config)
+    results = run_jobs(jobs, s.out, s.workers, s.backend, ray_address=s.ray_address)
+    table, failures = _sweep_table(s, configs, results)
+    Console().print(table)
+    for r in failures:
+        tb = f"; traceback in {r['run_dir']}/traceback.txt" if status_of(r) == "failed" else ""
+        print(f"{status_of(r)}: {r['label']} seed {r['seed']}: "  # one line each: greppable
+              f"{r.get('error', 'did not finish')}{tb}")
+    missing = s.seeds * len(configs) - len(results)
+    print(f"runs and sweep.json in {s.out}"
+          + (f"; {len(failures) + missing} job(s) did not finish: rerun the same command to "
+             "retry them" if failures or missing else ""))
+    return 1 if failures or missing else 0
+
+
+def _grid_axes(items: list[str]) -> dict[str, list]:
+    """--grid KEY=V1,V2,... as {KEY: [V1, V2, ...]}; a value given twice is an error naming
+    it as it was typed (0.001 and 1e-3)."""
     axes: dict[str, list] = {}
-    for k, vals in _pairs(s.grid, "--grid").items():
+    for k, vals in _pairs(items, "--grid").items():
         texts = _split_top(vals)
         axes[k] = [_value(v) for v in texts]
         seen: dict[str, str] = {}
@@ -213,12 +235,14 @@ def sweep_main(argv: list[str], prog: str) -> int:
                 raise ValueError(f"--grid {k}: {seen[key]} and {text} are the same value; "
                                  "give each value once")
             seen[key] = text
-    common = {k: _value(v) for k, v in _pairs(s.set, "--set").items()}
-    configs = grid(axes)
-    jobs = make_jobs(s.algo, configs, range(s.seeds), s.out, common)  # names checked here
-    for config in configs:  # fail before starting anything: every setting is checked here
-        settings_for(s.algo, **common, **config)
-    results = run_jobs(jobs, s.out, s.workers, s.backend, ray_address=s.ray_address)
+    return axes
+
+
+def _sweep_table(s: SweepSettings, configs: list[dict],
+                 results: list[dict]) -> tuple[Table, list[dict]]:
+    """A row per configuration, over its seeds; and the results that did not finish."""
+    from rlfoundations.experiments.sweep import label_of, status_of
+
     table = Table(title=f"{s.algo} sweep: {len(configs)} configurations x {s.seeds} seeds")
     table.add_column("configuration", overflow="fold")
     for col in ("solved", "median steps to solve", "final eval median [IQR]", "median train s",
@@ -229,26 +253,22 @@ def sweep_main(argv: list[str], prog: str) -> int:
         rs = [r for r in results if r["label"] == label_of(config)]
         bad = [r for r in rs if status_of(r) not in ("ok", "diverged")]
         failures += bad
-        rs = [r for r in rs if r not in bad]
-        evals = np.array([r["final_eval_mean"] for r in rs], dtype=float)
-        steps = [r["solved_at_env_steps"] for r in rs if r["solved"]]
-        diverged = sum(status_of(r) == "diverged" for r in rs)
-        q1, med, q3 = (np.nanpercentile(evals, [25, 50, 75])
-                       if np.isfinite(evals).any() else (np.nan,) * 3)
-        table.add_row(label_of(config), f"{len(steps)}/{len(rs)}"
-                      + (f" ({diverged} diverged)" if diverged else ""),
-                      f"{np.median(steps):,.0f}" if steps else "-",
-                      f"{med:.1f} [{q1:.1f}, {q3:.1f}]" if rs else "-",
-                      f"{np.median([r['train_wall_s'] for r in rs]):.2f}" if rs else "-",
-                      str(len(bad)) if bad else "")
-    console = Console()
-    console.print(table)
-    for r in failures:
-        tb = f"; traceback in {r['run_dir']}/traceback.txt" if status_of(r) == "failed" else ""
-        print(f"{status_of(r)}: {r['label']} seed {r['seed']}: "  # one line each: greppable
-              f"{r.get('error', 'did not finish')}{tb}")
-    missing = s.seeds * len(configs) - len(results)
-    print(f"runs and sweep.json in {s.out}"
-          + (f"; {len(failures) + missing} job(s) did not finish: rerun the same command to "
-             "retry them" if failures or missing else ""))
-    return 1 if failures or missing else 0
+        table.add_row(label_of(config), *_sweep_row([r for r in rs if r not in bad], len(bad)))
+    return table, failures
+
+
+def _sweep_row(rs: list[dict], failed: int) -> list[str]:
+    """One configuration's cells over its finished runs ``rs``: solved (and diverged), median
+    steps to solve, final evaluation median [IQR], median training seconds, failed runs."""
+    from rlfoundations.experiments.sweep import status_of
+
+    evals = np.array([r["final_eval_mean"] for r in rs], dtype=float)
+    steps = [r["solved_at_env_steps"] for r in rs if r["solved"]]
+    diverged = sum(status_of(r) == "diverged" for r in rs)
+    q1, med, q3 = (np.nanpercentile(evals, [25, 50, 75])
+                   if np.isfinite(evals).any() else (np.nan,) * 3)
+    return [f"{len(steps)}/{len(rs)}" + (f" ({diverged} diverged)" if diverged else ""),
+            f"{np.median(steps):,.0f}" if steps else "-",
+            f"{med:.1f} [{q1:.1f}, {q3:.1f}]" if rs else "-",
+            f"{np.median([r['train_wall_s'] for r in rs]):.2f}" if rs else "-",
+            str(failed) if failed else ""]
