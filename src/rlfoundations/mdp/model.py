@@ -333,51 +333,66 @@ def _check_gamma(gamma: Any) -> float:
 def _to_stacked_csr(P: Any) -> tuple[sp.csr_matrix, int, int]:
     """Any accepted P layout -> CSR (S*A, S) with row s*A + a, float64, int32 indices."""
     if isinstance(P, list | tuple) and P and all(_is_sparse(m) for m in P):
-        A = len(P)
-        shapes = {m.shape for m in P}
-        S = P[0].shape[0]
-        for a, m in enumerate(P):
-            if m.ndim != 2 or m.shape != (S, S):
-                raise ValueError(f"P[{a}] has shape {m.shape}; every P[a] must be (S, S) = "
-                                 f"({S}, {S})")
-        del shapes
-        rows, cols, vals = [], [], []
-        for a, m in enumerate(P):  # a loop over actions, not states
-            c = sp.coo_matrix(m)
-            rows.append(c.row.astype(np.int64) * A + a)
-            cols.append(c.col)
-            vals.append(c.data)
-        stacked = sp.csr_matrix(
-            (np.concatenate(vals).astype(np.float64),
-             (np.concatenate(rows), np.concatenate(cols))), shape=(S * A, S))
+        stacked, S, A = _stack_sparse_per_action(P)
     elif _is_sparse(P):
-        if P.ndim != 2 or P.shape[0] % max(P.shape[1], 1) or P.shape[1] == 0:
-            raise ValueError(f"a single sparse P must have shape (S*A, S) (row s*A + a); "
-                             f"got {P.shape}")
-        S = P.shape[1]
-        A = P.shape[0] // S
-        stacked = P if P.format == "csr" else sp.csr_matrix(P)
-        if not isinstance(stacked, sp.csr_matrix):
-            stacked = sp.csr_matrix(stacked)
-        if stacked.dtype != np.float64:
-            stacked = stacked.astype(np.float64)
+        stacked, S, A = _stacked_from_sparse(P)
     else:
-        try:
-            dense = np.asarray(P, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"P must be an array of shape (A, S, S), a list of A sparse (S, S) "
-                            f"matrices or a sparse (S*A, S) matrix; got {type(P).__name__} "
-                            f"({exc})") from None
-        if dense.ndim != 3 or dense.shape[1] != dense.shape[2] or 0 in dense.shape:
-            raise ValueError(f"P must have shape (A, S, S); got {dense.shape}")
-        A, S = dense.shape[0], dense.shape[1]
-        stacked = sp.csr_matrix(dense.transpose(1, 0, 2).reshape(S * A, S))
+        stacked, S, A = _stack_dense(P)
     if S == 0 or A == 0:
         raise ValueError(f"P must have S >= 1 states and A >= 1 actions; got S={S}, A={A}")
     if stacked.indptr.dtype != np.int32 and stacked.nnz < 2**31 - 1:
         stacked.indptr = stacked.indptr.astype(np.int32)
         stacked.indices = stacked.indices.astype(np.int32)
     return stacked, S, A
+
+
+def _stack_sparse_per_action(P: list | tuple) -> tuple[sp.csr_matrix, int, int]:
+    """A sparse (S, S) matrix P[a] per action -> the stacked CSR (S*A, S)."""
+    A = len(P)
+    S = P[0].shape[0]
+    for a, m in enumerate(P):
+        if m.ndim != 2 or m.shape != (S, S):
+            raise ValueError(f"P[{a}] has shape {m.shape}; every P[a] must be (S, S) = "
+                             f"({S}, {S})")
+    rows, cols, vals = [], [], []
+    for a, m in enumerate(P):  # a loop over actions, not states
+        c = sp.coo_matrix(m)
+        rows.append(c.row.astype(np.int64) * A + a)
+        cols.append(c.col)
+        vals.append(c.data)
+    stacked = sp.csr_matrix(
+        (np.concatenate(vals).astype(np.float64),
+         (np.concatenate(rows), np.concatenate(cols))), shape=(S * A, S))
+    return stacked, S, A
+
+
+def _stacked_from_sparse(P: Any) -> tuple[sp.csr_matrix, int, int]:
+    """A sparse matrix already stacked (S*A, S) -> a float64 CSR matrix of it."""
+    if P.ndim != 2 or P.shape[0] % max(P.shape[1], 1) or P.shape[1] == 0:
+        raise ValueError(f"a single sparse P must have shape (S*A, S) (row s*A + a); "
+                         f"got {P.shape}")
+    S = P.shape[1]
+    A = P.shape[0] // S
+    stacked = P if P.format == "csr" else sp.csr_matrix(P)
+    if not isinstance(stacked, sp.csr_matrix):
+        stacked = sp.csr_matrix(stacked)
+    if stacked.dtype != np.float64:
+        stacked = stacked.astype(np.float64)
+    return stacked, S, A
+
+
+def _stack_dense(P: Any) -> tuple[sp.csr_matrix, int, int]:
+    """A dense (A, S, S) array -> the stacked CSR (S*A, S)."""
+    try:
+        dense = np.asarray(P, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"P must be an array of shape (A, S, S), a list of A sparse (S, S) "
+                        f"matrices or a sparse (S*A, S) matrix; got {type(P).__name__} "
+                        f"({exc})") from None
+    if dense.ndim != 3 or dense.shape[1] != dense.shape[2] or 0 in dense.shape:
+        raise ValueError(f"P must have shape (A, S, S); got {dense.shape}")
+    A, S = dense.shape[0], dense.shape[1]
+    return sp.csr_matrix(dense.transpose(1, 0, 2).reshape(S * A, S)), S, A
 
 
 def _to_expected_reward(R: Any, P: sp.csr_matrix, S: int, A: int, mdp: TabularMDP) -> np.ndarray:
