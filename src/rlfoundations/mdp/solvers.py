@@ -391,41 +391,72 @@ def value_iteration(
     _check_tol(tol)
     if iterations is not None and iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
-    gamma, S, A = mdp.gamma, mdp.S, mdp.A
-    if gamma >= 1.0 and iterations is None:
+    if mdp.gamma >= 1.0 and iterations is None:
         _check_episodic(mdp)
-    V = np.zeros(S) if V0 is None else np.array(V0, dtype=np.float64)
-    if V.shape != (S,):
-        raise ValueError(f"V0 must have shape (S,) = ({S},); got {V.shape}")
-    V[mdp.terminal] = 0.0
-    span = extrapolate and _span_ok(mdp) and iterations is None
-    Q, TV = np.empty((S, A)), np.empty(S)  # buffers, reused by every sweep
-    traj: list[np.ndarray] = [V.copy()] if trace else []
-    stop, k, Q_at_V = Stop(False, False, 0.0, np.inf), 0, None
+    V = _initial_values(mdp, V0)
+    traj: list[np.ndarray] | None = [V.copy()] if trace else None
     operator(mdp)
-    for step in range(1, (iterations if iterations is not None else max_iter) + 1):
-        k = step
+    if iterations is None:
+        span = extrapolate and _span_ok(mdp)
+        V, Q_at_V, k, stop = _sweep_until_stop(mdp, V, tol, max_iter, span, traj)
+        bound, converged = stop.bound, stop.done
+    else:
+        V, k, bound = _sweep_exactly(mdp, V, iterations, tol, traj)
+        Q_at_V, converged = None, mdp.gamma < 1.0 and bound <= tol
+    return _final(mdp, V.copy(), Q_at_V, iterations=k, bound=float(bound),
+                  converged=converged, method="value-iteration",
+                  trace=None if traj is None else np.array(traj))
+
+
+def _initial_values(mdp: TabularMDP, V0: np.ndarray | None) -> np.ndarray:
+    """V_0: zeros, or a copy of ``V0`` (S,); 0 at terminal states either way."""
+    V = np.zeros(mdp.S) if V0 is None else np.array(V0, dtype=np.float64)
+    if V.shape != (mdp.S,):
+        raise ValueError(f"V0 must have shape (S,) = ({mdp.S},); got {V.shape}")
+    V[mdp.terminal] = 0.0
+    return V
+
+
+def _sweep_until_stop(mdp: TabularMDP, V: np.ndarray, tol: float, max_iter: int, span: bool,
+                      traj: list[np.ndarray] | None
+                      ) -> tuple[np.ndarray, np.ndarray | None, int, Stop]:
+    """V_{k+1} = max_a Q_k from V_0 = ``V`` (updated in place) until :func:`stopping_rule`
+    stops, at most ``max_iter`` sweeps. Returns V with the rule's shift added, Q at that V
+    when the rule stopped at V_k (None when at V_{k+1}: the caller backs it up), the number
+    of sweeps k and the rule's last Stop. ``traj`` gets V_1, ..., V_k."""
+    gamma = mdp.gamma
+    Q, TV = np.empty((mdp.S, mdp.A)), np.empty(mdp.S)  # buffers, reused by every sweep
+    stop, k = Stop(False, False, 0.0, np.inf), 0
+    for k in range(1, max_iter + 1):
         bellman_backup(mdp, V, out=Q)   # Q_k = R + gamma P V_k
         max_over_actions(mdp, Q, out=TV)  # V_{k+1} = max_a Q_k
         stop = stopping_rule(TV - V, gamma, tol, span)
-        if trace:
+        if traj is not None:
             traj.append(TV.copy())
         if stop.done and stop.at_V:  # V_k + shift, whose Q is Q_k + gamma shift (rows sum to 1)
             V += stop.shift
-            Q_at_V = Q + gamma * stop.shift
-            break
+            return V, Q + gamma * stop.shift, k, stop
         V, TV = TV, V  # V_{k+1}
-        if stop.done and iterations is None:
+        if stop.done:
             V += stop.shift
             break
-    if iterations is not None:  # K sweeps exactly: report the sup bound at V_K
-        bound = stopping_rule(V - TV, gamma, tol, False).bound if k else np.inf
-        converged = gamma < 1.0 and bound <= tol
-    else:
-        bound, converged = stop.bound, stop.done
-    return _final(mdp, V.copy(), Q_at_V, iterations=k, bound=float(bound),
-                  converged=converged, method="value-iteration",
-                  trace=np.array(traj) if trace else None)
+    return V, None, k, stop
+
+
+def _sweep_exactly(mdp: TabularMDP, V: np.ndarray, iterations: int, tol: float,
+                   traj: list[np.ndarray] | None) -> tuple[np.ndarray, int, float]:
+    """V_K after exactly K = ``iterations`` sweeps from V_0 = ``V``, K, and the sup bound of
+    :func:`stopping_rule` read at V_K (inf for K = 0). ``traj`` gets V_1, ..., V_K."""
+    Q, TV = np.empty((mdp.S, mdp.A)), np.empty(mdp.S)  # buffers, reused by every sweep
+    for _ in range(iterations):
+        bellman_backup(mdp, V, out=Q)   # Q_k = R + gamma P V_k
+        max_over_actions(mdp, Q, out=TV)  # V_{k+1} = max_a Q_k
+        if traj is not None:
+            traj.append(TV.copy())
+        V, TV = TV, V  # V_{k+1}
+    if iterations == 0:
+        return V, 0, np.inf
+    return V, iterations, stopping_rule(V - TV, mdp.gamma, tol, False).bound
 
 
 # --------------------------------------------------------- policy iteration
