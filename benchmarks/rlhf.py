@@ -30,10 +30,10 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from rlfoundations.experiments.stats import compare, summarize
 from rlfoundations.rlhf.run import execute, prepare
 from rlfoundations.rlhf.settings import RLHFSettings, SweepSettings
 from rlfoundations.rlhf.sweep import sweep
+from rlfoundations.stats import compare, summarize
 
 ROOT = Path(__file__).resolve().parent.parent
 RLF = str(Path(sys.executable).parent / "rlf")

@@ -3,12 +3,13 @@ import json
 import numpy as np
 import pytest
 
+from rlfoundations import stats
 from rlfoundations.cli import main
-from rlfoundations.experiments import stats
-from rlfoundations.experiments.gradient_probe import gradient_stats, probe, weights
+from rlfoundations.experiments.gradient_probe import probe, weights
 from rlfoundations.experiments.sweep import grid, make_jobs, run_jobs
 from rlfoundations.experiments.variance import VarianceSettings, run
 from rlfoundations.settings import check
+from rlfoundations.stats import gradient_stats
 
 
 def test_iqm_and_summary():

@@ -16,11 +16,12 @@ with weights w_t:
 the lesson's G_t drops the gamma^t, as most implementations do. Normalizing changes the
 estimator's scale and, episode by episode, its direction.)
 
-and we report, over the K gradients: the norm of their mean, the total variance
-E||g - mean||^2 (the trace of the covariance), the scale-free relative variance
-E||g - mean||^2 / ||mean||^2 (normalization rescales gradients, so only this compares
-estimators fairly), and the mean cosine between one episode's gradient and the mean of
-the others (how often a single episode points the right way).
+and we report, over the K gradients (``rlfoundations.stats.gradient_stats``): the norm of
+their mean, the total variance E||g - mean||^2 (the trace of the covariance), the
+scale-free relative variance E||g - mean||^2 / ||mean||^2 (normalization rescales
+gradients, so only this compares estimators fairly), and the mean cosine between one
+episode's gradient and the mean of the others (how often a single episode points the right
+way).
 """
 
 from __future__ import annotations
@@ -33,8 +34,7 @@ from rlfoundations.envs import check_env_id, make_env
 from rlfoundations.evaluate import frozen_transform
 from rlfoundations.nn import Policy, make_actor, make_policy
 from rlfoundations.rollout import Collector
-
-ESTIMATORS = ("total return", "reward-to-go", "normalized G_t", "G_t - b")
+from rlfoundations.stats import gradient_stats
 
 
 def weights(rewards: np.ndarray, valid: np.ndarray, gamma: float) -> dict[str, np.ndarray]:
@@ -69,18 +69,6 @@ def per_episode_gradients(policy: Policy, obs: np.ndarray, actions: np.ndarray,
         g = torch.autograd.grad(loss, params)
         grads.append(torch.cat([x.reshape(-1) for x in g]).numpy())
     return np.stack(grads)
-
-
-def gradient_stats(g: np.ndarray) -> dict[str, float]:
-    K = g.shape[0]
-    mean = g.mean(0)
-    total_var = float(((g - mean) ** 2).sum(1).mean())
-    loo = (g.sum(0, keepdims=True) - g) / (K - 1)  # the mean of the other episodes
-    cos = (g * loo).sum(1) / (np.linalg.norm(g, axis=1) * np.linalg.norm(loo, axis=1) + 1e-12)
-    mean_sq = float(mean @ mean)
-    return {"mean_norm": float(np.sqrt(mean_sq)), "total_variance": total_var,
-            "relative_variance": total_var / mean_sq if mean_sq > 0 else float("inf"),
-            "mean_cosine": float(cos.mean())}
 
 
 def probe(env: str = "CartPole-v1", episodes: int = 64, seed: int = 0, gamma: float = 0.99,

@@ -21,7 +21,7 @@ from typing import Any, Literal
 import numpy as np
 from scipy import stats as sps
 
-from rlfoundations.experiments import stats
+from rlfoundations import stats
 from rlfoundations.experiments.sweep import make_jobs, run_jobs, status_of
 from rlfoundations.runs import read_progress, write_json
 from rlfoundations.settings import Count, NonNegativeInt, SeedCount, check

@@ -48,11 +48,11 @@ import torch
 
 from rlfoundations.advantages import discounted_cumsum
 from rlfoundations.algos.ppo import clipped_surrogate
-from rlfoundations.experiments.gradient_probe import gradient_stats
 from rlfoundations.rlhf.language import Language, lengths
 from rlfoundations.rlhf.model import RewardModel, TinyLM, as_tensors
 from rlfoundations.rlhf.preferences import gold_score
 from rlfoundations.rlhf.settings import RLHFSettings
+from rlfoundations.stats import gradient_stats
 
 BASELINES = ("none", "mean", "rloo")
 
@@ -203,7 +203,7 @@ class Finetuner:
     def gradient_variance(self, n: int, seed: int) -> dict[str, dict[str, float]]:
         """Per-completion gradients g_i = grad sum_t log pi_theta(a_t|s_t) (G_t - b_i) of
         each baseline, at the current pi_theta on ~n completions, through
-        ``experiments.gradient_probe.gradient_stats`` (mean norm, total and relative variance,
+        ``rlfoundations.stats.gradient_stats`` (mean norm, total and relative variance,
         mean cosine with the others' mean), as ``rlf experiment gradient-variance`` on CartPole.
         One backward pass per completion for sum_t log pi G_t and one for sum_t log pi; each
         baseline's g_i is their combination g_G - b_i g_1."""

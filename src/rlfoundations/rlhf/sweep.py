@@ -5,7 +5,7 @@ KL(pi_theta || pi_ref) grows, the proxy keeps rising while the gold score rises,
 falls. Here, for each seed, stages 1-3 (pi_ref, the pairs, r_phi) are made once and
 stage 4 is run once per beta on them, so the betas differ in nothing else. Per beta, over
 the seeds: the final proxy, gold and KL, the peak gold along training, and the gain in gold
-over pi_ref with its bootstrap 95% CI (``rlfoundations.experiments.stats``). The peak is
+over pi_ref with its bootstrap 95% CI (``rlfoundations.stats``). The peak is
 that of the SMOOTH-update moving average of the training batches' gold score.
 
     <out>/sweep.json   settings, per-run results, per-beta summaries
@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rlfoundations.experiments.stats import compare, summarize
 from rlfoundations.plots import moving_average
 from rlfoundations.rlhf.run import execute, prepare
 from rlfoundations.rlhf.settings import SweepSettings
 from rlfoundations.runs import write_json
+from rlfoundations.stats import compare, summarize
 
 SMOOTH = 20  # updates in the moving average of the curves
 

@@ -1,10 +1,13 @@
-"""Statistics for comparing runs across seeds, honestly.
+"""Statistics for comparing runs across seeds, honestly, and for a sample of gradients.
 
 Few seeds and skewed returns are the rule in RL, so every summary comes with its
 uncertainty: a percentile bootstrap 95% confidence interval (scipy.stats.bootstrap), the
 interquartile mean (IQM, the mean of the middle 50%, robust to one lucky or unlucky seed;
 Agarwal et al. 2021), and two tests of a difference between two groups: Welch's t-test
 (no equal-variance assumption) and the Mann-Whitney U test (no normality assumption).
+
+:func:`gradient_stats` summarises K per-episode (or per-completion) policy gradients, as
+``experiments.gradient_probe`` and the RLHF fine-tuner measure them.
 """
 
 from __future__ import annotations
@@ -92,3 +95,19 @@ def curve_band(curves: np.ndarray, confidence: float = 0.95, n_resamples: int = 
     means = counts @ curves / runs
     alpha = (1 - confidence) / 2
     return mean, np.quantile(means, alpha, axis=0), np.quantile(means, 1 - alpha, axis=0)
+
+
+def gradient_stats(g: np.ndarray) -> dict[str, float]:
+    """Over K gradients g (K, n_params), one per episode: the norm of their mean ||E g||,
+    the total variance E||g - E g||^2 (the trace of their covariance), the relative variance
+    E||g - E g||^2 / ||E g||^2 (scale-free: it compares estimators of different scales),
+    and the mean cosine between each g_k and the mean of the other K - 1."""
+    K = g.shape[0]
+    mean = g.mean(0)
+    total_var = float(((g - mean) ** 2).sum(1).mean())
+    loo = (g.sum(0, keepdims=True) - g) / (K - 1)  # the mean of the other episodes
+    cos = (g * loo).sum(1) / (np.linalg.norm(g, axis=1) * np.linalg.norm(loo, axis=1) + 1e-12)
+    mean_sq = float(mean @ mean)
+    return {"mean_norm": float(np.sqrt(mean_sq)), "total_variance": total_var,
+            "relative_variance": total_var / mean_sq if mean_sq > 0 else float("inf"),
+            "mean_cosine": float(cos.mean())}
