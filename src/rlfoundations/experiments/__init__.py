@@ -5,5 +5,7 @@
   across many seeds, with honest statistics.
 * ``gradient_probe``: the variance of policy-gradient estimators, measured at fixed
   parameters.
-* ``stats``: bootstrap confidence intervals, IQM, Welch and Mann-Whitney tests.
+
+Their statistics (bootstrap confidence intervals, IQM, Welch and Mann-Whitney tests, the
+spread of a sample of gradients) are in ``rlfoundations.stats``, shared with the RLHF part.
 """
