@@ -5,8 +5,8 @@ import torch
 
 from rlfoundations import train
 from rlfoundations.algos import A2C, PPO
-from rlfoundations.algos.ppo import clipped_surrogate
 from rlfoundations.envs.serial import SerialVectorEnv
+from rlfoundations.losses import clipped_surrogate
 from rlfoundations.rollout import Collector
 from rlfoundations.settings import A2CSettings, PPOSettings, load_preset
 from rlfoundations.trainer import settings_for

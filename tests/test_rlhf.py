@@ -198,3 +198,15 @@ def test_sweep_writes_its_table_and_plot(tmp_path):
     assert read_json(tmp_path / "sweep.json")["per_beta"].keys() == {"0", "0.5"}
     assert (tmp_path / "sweep.png").stat().st_size > 1000
     assert (tmp_path / "s1-beta0.5" / "summary.json").is_file()
+
+
+def test_the_fine_tuner_does_not_import_gymnasium():
+    """RLHF in miniature is a language task: it shares PPO's clipped loss
+    (rlfoundations.losses) without pulling in the env stack."""
+    import subprocess
+    import sys
+
+    code = "import sys, rlfoundations.rlhf.finetune; print('gymnasium' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "False"

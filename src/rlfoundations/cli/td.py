@@ -95,7 +95,7 @@ def main(argv: list[str], prog: str) -> int:
 
 
 def _ci(x: np.ndarray) -> list[float]:
-    from rlfoundations.experiments.stats import bootstrap_ci
+    from rlfoundations.stats import bootstrap_ci
 
     x = np.asarray(x, dtype=np.float64)
     x = x[np.isfinite(x)]

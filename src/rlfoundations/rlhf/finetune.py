@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from rlfoundations.advantages import discounted_cumsum
-from rlfoundations.algos.ppo import clipped_surrogate
+from rlfoundations.losses import clipped_surrogate
 from rlfoundations.rlhf.language import Language, lengths
 from rlfoundations.rlhf.model import RewardModel, TinyLM, as_tensors
 from rlfoundations.rlhf.preferences import gold_score

@@ -87,7 +87,7 @@ class RLHFSettings:
     other k - 1 completions of the same prompt (RLOO, leave-one-out)."""
     update: Literal["reinforce", "ppo"] = "reinforce"
     """reinforce: one gradient step per batch, the lesson's loss; ppo: ppo_epochs steps on
-    the clipped surrogate (rlfoundations.algos.ppo.clipped_surrogate), same advantages."""
+    the clipped surrogate (rlfoundations.losses.clipped_surrogate), same advantages."""
     ppo_epochs: Count = 4
     """ppo: gradient steps per batch."""
     clip_range: Positive = 0.2
