@@ -103,8 +103,10 @@ nav:
       - notebooks/04-return-normalization.ipynb
       - notebooks/05-gaussian-policy-pendulum.ipynb
       - notebooks/06-rlhf-miniature.ipynb
+      - notebooks/07-td-learning.ipynb
   - Guides:
       - Tabular MDPs: mdp.md
+      - Tabular TD learning: td.md
       - Exercise 4, REINFORCE and RLHF: rlhf.md
   - Results:
       - Experiments: experiments.md
@@ -118,6 +120,7 @@ nav:
       - mdp.policies: api/mdp-policies.md
       - mdp.gradient: api/mdp-gradient.md
       - mdp.examples: api/mdp-examples.md
+      - rlfoundations.td: api/td.md
       - Networks, rollout, advantages: api/sampled.md
       - Algorithms: api/algos.md
       - Trainer, settings, runs: api/trainer.md
