@@ -275,7 +275,7 @@ _ADAPTERS: dict[type, Any] = {}
 
 
 def _adapter(cls: type) -> Any:
-    """pydantic's TypeAdapter of ``cls``, built once (building one costs about 5 ms)."""
+    """pydantic's TypeAdapter of ``cls``, built once per class (building one is not free)."""
     if cls not in _ADAPTERS:
         from pydantic import TypeAdapter
 

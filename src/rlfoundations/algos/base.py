@@ -95,7 +95,7 @@ class Algorithm(Protocol):
 
 
 def adam(groups: list[dict[str, Any]], eps: float = 1e-8) -> torch.optim.Adam:
-    """Adam, fused where this torch build offers it on the CPU (about 3x cheaper a step)."""
+    """Adam, fused where this torch build offers it on the CPU (cheaper a step: one kernel)."""
     try:
         return torch.optim.Adam(groups, eps=eps, fused=True)
     except (RuntimeError, TypeError):  # pragma: no cover - older torch builds

@@ -53,7 +53,7 @@ class Prepared:
 
 def prepare(s: RLHFSettings, progress=None) -> Prepared:
     """The language, pi_ref, the labelled pairs and r_phi, all from ``s.seed``."""
-    torch.set_num_threads(s.torch_threads)  # torch's default, all cores, is 4-9x slower here
+    torch.set_num_threads(s.torch_threads)  # torch's default, all cores, is slower at this size
     torch.manual_seed(s.seed)
     rng = np.random.default_rng(s.seed)
     gen = torch.Generator().manual_seed(s.seed)
