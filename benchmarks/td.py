@@ -2,7 +2,6 @@
 
     python benchmarks/td.py speed [--runs 1000] [--episodes 500] [--loop-runs 20]
                                   [--repeats 3]
-    python benchmarks/td.py budgets [--runs 100] [--out build/td-budgets.json]
 
 ``speed``: Q-learning on CliffWalking (epsilon 0.1, alpha 0.5, gamma 1), 1,000 runs of 500
 episodes each through ``rlfoundations.td.learn_q``, against the loop that Gymnasium's
@@ -10,16 +9,11 @@ tutorials and most course code write (one run at a time, ``env.step`` and one Q-
 update per step), timed on ``--loop-runs`` runs and scaled to the same number of runs (the
 runs are independent, so the loop's time is linear in them). CPU time of this process
 (numpy is single-threaded at these sizes), medians over ``--repeats``; the two alternate.
-
-``budgets``: for every control algorithm on FrozenLake 8x8 (slippery) and Taxi with its
-preset (``rlfoundations/presets/td.json``), the episodes after which at least 95% of
-``--runs`` runs have a greedy policy whose exact value at the start is within 1% of V*.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 
@@ -81,48 +75,16 @@ def speed(args) -> None:
     print(f"| ratio | {lp / v:.0f}x |")
 
 
-def budgets(args) -> None:
-    from rlfoundations.mdp.examples import make
-    from rlfoundations.td import CONTROL_ALGOS, learn_q
-    from rlfoundations.td.presets import td_settings
-
-    table = {}
-    for name in ("frozenlake8x8", "taxi"):
-        mdp = make(name)
-        for algo in CONTROL_ALGOS:
-            if algo == "soft-q":
-                continue  # it learns the soft Q*, whose greedy policy is not V*'s target
-            s = td_settings(name, algo, runs=args.runs)
-            t0 = time.process_time()
-            res = learn_q(mdp, s)
-            cpu = time.process_time() - t0
-            gap = res.V_star_start - res.greedy_value
-            ok = np.isfinite(gap) & (gap <= 0.01 * abs(res.V_star_start))
-            share = ok.mean(axis=0)
-            hit = np.flatnonzero(share >= 0.95)
-            needed = int(res.eval_episodes[hit[0]]) if len(hit) else None
-            table[f"{name}:{algo}"] = {"episodes_needed": needed,
-                                       "share_within_1pct_at_end": float(share[-1]),
-                                       "budget": s.episodes, "cpu_s": round(cpu, 1)}
-            print(name, algo, table[f"{name}:{algo}"], flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(table, f, indent=1)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
-    sp = sub.add_parser("speed")
+    sp = sub.add_parser("speed", help="vectorized runs against the tutorial's loop")
     sp.add_argument("--runs", type=int, default=1000)
     sp.add_argument("--episodes", type=int, default=500)
     sp.add_argument("--loop-runs", type=int, default=20)
     sp.add_argument("--repeats", type=int, default=3)
-    bp = sub.add_parser("budgets")
-    bp.add_argument("--runs", type=int, default=100)
-    bp.add_argument("--out")
     args = p.parse_args()
-    speed(args) if args.what == "speed" else budgets(args)
+    speed(args)
 
 
 if __name__ == "__main__":
