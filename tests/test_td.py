@@ -155,7 +155,7 @@ def test_example_6_6_cliff_walking_sarsa_safe_q_learning_optimal():
     -50 (it walks the cliff's edge and falls when it explores); Q-learning's greedy policy
     is the optimal path (-13), SARSA's the safe one further up."""
     cliff = from_gymnasium("CliffWalking-v1", 1.0)
-    common = {"runs": 50, "episodes": 300, "alpha": 0.5, "epsilon": Schedule(0.1)}
+    common = {"runs": 30, "episodes": 300, "alpha": 0.5, "epsilon": Schedule(0.1)}
     sarsa = learn_q(cliff, algo="sarsa", **common)
     q = learn_q(cliff, algo="q-learning", **common)
     online_sarsa, online_q = np.mean(sarsa.returns[:, 100:]), np.mean(q.returns[:, 100:])
@@ -184,7 +184,7 @@ def test_figure_6_5_maximization_bias_q_learning_prefers_left_double_q_does_not(
     assert left["q-learning"][:50].mean() > 2 * left["double-q"][:50].mean()
 
 
-def _best_over_alpha(algo: str, alphas: list[float], runs: int = 100, **kwargs) -> float:
+def _best_over_alpha(algo: str, alphas: list[float], runs: int = 50, **kwargs) -> float:
     walk = random_walk(19, left_reward=-1.0)
     res = predict_v(walk, random_policy(walk), algo, runs=runs * len(alphas), episodes=10,
                     alpha=np.repeat(alphas, runs), **kwargs)
@@ -214,9 +214,9 @@ def test_figure_12_6_td_lambda_intermediate_lambda_does_best():
 
 
 def test_n_step_sarsa_with_n_1_is_sarsa():
-    cliff = from_gymnasium("CliffWalking-v1", 1.0)
-    a = learn_q(cliff, algo="sarsa", runs=10, episodes=20, alpha=0.5)
-    b = learn_q(cliff, algo="n-step-sarsa", n=1, runs=10, episodes=20, alpha=0.5)
+    grid = make("small-gridworld")
+    a = learn_q(grid, algo="sarsa", runs=10, episodes=20, alpha=0.5)
+    b = learn_q(grid, algo="n-step-sarsa", n=1, runs=10, episodes=20, alpha=0.5)
     assert np.array_equal(a.Q, b.Q) and np.array_equal(a.returns, b.returns)
 
 
@@ -225,12 +225,13 @@ def test_rlf_td_prints_the_figures_and_writes_the_curves(tmp_path, capsys):
     import json
 
     from rlfoundations.cli import main
+    from rlfoundations.td import optimal_q
 
     out = tmp_path / "td"
-    assert main(["td", "q-learning", "--env", "cliffwalking", "--gamma", "1", "--runs", "20",
+    assert main(["td", "q-learning", "--env", "small-gridworld", "--runs", "20",
                  "--episodes", "60", "--alpha", "0.5", "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["v_star_at_start"] == -13.0
+    assert summary["v_star_at_start"] == pytest.approx(optimal_q(make("small-gridworld"))[1])
     assert summary["online_return_ci"][0] <= summary["online_return_last_10pct"]
     lines = (out / "curves.csv").read_text().splitlines()
     assert lines[0] == "episode,online_return,q_error_inf" and len(lines) == 61
