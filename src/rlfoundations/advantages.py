@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.signal import lfilter
 
+from rlfoundations.reference import forced
+
 if TYPE_CHECKING:  # torch only for the annotation: this module is shared with the tabular side
     import torch
 
@@ -47,7 +49,11 @@ def discounted_cumsum(x: np.ndarray, discount: float,
     - x zero after the first done of every column (the episodic layout: each column one
       episode from t = 0, then padding): the resets change nothing, one filter again;
     - otherwise (many short episodes) the plain loop over t, vectorized over the columns.
+
+    ``RLF_REFERENCE`` (``rlfoundations.reference``) takes the loop always.
     """
+    if forced():
+        return discounted_cumsum_reference(x, discount, done)
     x = np.asarray(x, dtype=np.float64)
     if done is None or x.shape[0] < 2 or not x.size:
         return _filter(x, discount)

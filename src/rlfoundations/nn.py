@@ -8,13 +8,14 @@
 
 Acting (``make_actor``): ``NumpyActor`` runs the policy's MLP in numpy on *views* of the
 torch parameters (no copy: the optimizer's in-place updates are seen at once). Why by hand:
-at batch size 1 a torch forward costs about 30 us and ``torch.distributions`` sampling about
-330 us, against about 5 us for the same three matrix products in numpy; the gradient is still
-computed by torch, on the whole batch at once, from the very same parameters. ``TorchActor``
-is the plain reference beside it: the policy's own torch forward, the same noise, the same
+at batch size 1 a torch forward costs several times the same three matrix products in numpy
+(benchmarks/fast_paths.py measures what it wins end to end); the gradient is still computed
+by torch, on the whole batch at once, from the very same parameters. ``TorchActor`` is the
+plain reference beside it: the policy's own torch forward, the same noise, the same
 sampling; ``make_actor`` falls back to it for any network ``NumpyActor`` does not implement
-(it checks the layers, it never skips one), and a test compares the two on every policy the
-project builds.
+(it checks the layers, it never skips one) and under ``RLF_REFERENCE``, and a test compares
+the two on every policy the project builds. They agree to float32 rounding, not bit for bit
+(numpy's and torch's matrix products sum in different orders).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import torch
 from torch import nn
 
 from rlfoundations.normalization import ObservationNormalizer
+from rlfoundations.reference import forced
 
 LOG_2PI = math.log(2.0 * math.pi)
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
@@ -344,7 +346,10 @@ class NumpyActor(Actor):
 
 def make_actor(policy: Policy, rng: np.random.Generator,
                action_space: gym.Space | None = None) -> Actor:
-    """NumpyActor where it implements the policy's network, else TorchActor."""
+    """NumpyActor where it implements the policy's network, else TorchActor (always
+    TorchActor under ``RLF_REFERENCE``, ``rlfoundations.reference``)."""
+    if forced():
+        return TorchActor(policy, rng, action_space)
     try:
         return NumpyActor(policy, rng, action_space)
     except UnsupportedPolicy:

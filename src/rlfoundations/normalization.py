@@ -1,4 +1,4 @@
-"""Running normalization of observations and rewards (issue 8: the RL Zoo's ``normalize: true``).
+"""Running normalization of observations and rewards (the RL Zoo's ``normalize: true``).
 
 numpy only (no torch): the statistics live beside the envs, and a checkpoint stores them as a
 dict of numpy arrays (``state_dict``), which safetensors writes as it is.
@@ -19,6 +19,8 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+
+from rlfoundations.reference import forced
 
 __all__ = ["ObservationNormalizer", "RewardScaler", "RunningMeanStd"]
 
@@ -60,8 +62,9 @@ class RunningMeanStd:
         x = np.asarray(x, dtype=np.float64)
         if x.shape[1:] != self.shape or x.shape[0] == 0:
             raise ValueError(f"expected a batch of shape (n >= 1, *{self.shape}), got {x.shape}")
-        if x.shape[0] == 1:  # one env's step: its mean is the row, its variance 0 (the
-            # collector calls this every step; np.mean + np.var cost more than the merge)
+        if x.shape[0] == 1 and not forced():  # one env's step: its mean is the row, its
+            # variance 0 exactly (the collector calls this every step; np.mean + np.var cost
+            # more than the merge). The same floats as the reference below.
             self.update_from_moments(x[0], 0.0, 1)
         else:
             self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
@@ -231,10 +234,17 @@ class RewardScaler(_Switch):
     def scale_rollout(self, rewards: np.ndarray, dones: np.ndarray,
                       valid: np.ndarray | None = None) -> np.ndarray:
         """The same, step by step over a rollout (T, N) -> (T, N): identical to calling the
-        scaler at every step as the envs produced them (a loop over T, never over envs)."""
+        scaler at every step as the envs produced them (a loop over T, never over envs).
+        One env takes the fast path ``_scale_one_env`` unless ``RLF_REFERENCE`` is set."""
         rewards = np.asarray(rewards)
-        if self.num_envs == 1 and rewards.ndim == 2 and rewards.shape[1] == 1:
+        if (self.num_envs == 1 and rewards.ndim == 2 and rewards.shape[1] == 1
+                and not forced()):
             return self._scale_one_env(rewards, dones, valid)
+        return self._scale_steps(rewards, dones, valid)
+
+    def _scale_steps(self, rewards: np.ndarray, dones: np.ndarray,
+                     valid: np.ndarray | None) -> np.ndarray:
+        """``scale_rollout`` as the scaler called at every step (the reference)."""
         out = np.empty(rewards.shape, np.float64)
         for t in range(rewards.shape[0]):
             out[t] = self(rewards[t], dones[t], None if valid is None else valid[t])
@@ -245,8 +255,7 @@ class RewardScaler(_Switch):
         """``scale_rollout`` for one env (T, 1) in Python floats: the operations of
         ``__call__`` and ``RunningMeanStd.update_from_moments`` in the same order, so the
         same floats (a test compares them bit for bit), without the ten numpy calls on
-        one-element arrays that each step costs there (benchmarks/one_env_paths.py: 18 us a
-        step here, against 0.5)."""
+        one-element arrays that each step costs there (benchmarks/one_env_paths.py)."""
         gamma, eps, clip, train = self.gamma, self.eps, self.clip, self.training
         G = float(self.returns[0])
         mean, var, count = float(self.rms.mean), float(self.rms.var), self.rms.count

@@ -20,6 +20,7 @@ import numpy as np
 from gymnasium.vector import VectorEnv
 
 from rlfoundations.envs.serial import SerialVectorEnv
+from rlfoundations.reference import forced
 
 
 @dataclass
@@ -66,7 +67,15 @@ class Collector:
     The first reset of the envs uses ``seed``. ``transform`` (obs (..., obs_dim) -> the
     same) is applied to every observation as the envs return it, before the actor sees it
     and the batch stores it: observation normalization (``normalization``).
+
+    One env in a ``SerialVectorEnv`` takes the one-env fast paths (``_one_episode``,
+    ``_one_env_steps``); any other vector env, or ``RLF_REFERENCE`` (``rlfoundations.reference``,
+    asked per call), their references (``_batched_episodes``, ``_batched_steps``).
     """
+
+    def _one_env(self) -> bool:
+        """Whether this call takes a one-env fast path."""
+        return self.n == 1 and isinstance(self.envs, SerialVectorEnv) and not forced()
 
     def __init__(self, envs: VectorEnv, actor, seed: int | None = None,
                  max_episode_steps: int = 100_000,
@@ -105,7 +114,7 @@ class Collector:
 
         An episode still running after ``max_episode_steps`` is cut there (truncated).
         """
-        if self.n == 1 and isinstance(self.envs, SerialVectorEnv):
+        if self._one_env():
             return self._one_episode(deterministic)
         return self._batched_episodes(deterministic)
 
@@ -150,7 +159,7 @@ class Collector:
         """``episodes()`` for one env, stepping the Gymnasium env itself: at one env the
         batch bookkeeping (masks, per-step array ops) costs more than a CartPole step, and
         this is the lesson's setting. Same batch, same random numbers, same returns
-        (tests/test_rollout.py compares the two)."""
+        (tests/test_on_policy_path.py compares the two)."""
         assert isinstance(self.envs, SerialVectorEnv)
         env = self.envs.envs[0]
         obs, _ = env.reset(seed=self.seed)
@@ -182,7 +191,7 @@ class Collector:
 
     def steps(self, T: int) -> Batch:
         """``T`` steps of each env (T * N transitions, autoreset steps marked invalid)."""
-        if self.n == 1 and isinstance(self.envs, SerialVectorEnv):
+        if self._one_env():
             return self._one_env_steps(T)
         return self._batched_steps(T)
 

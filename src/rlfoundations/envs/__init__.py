@@ -1,19 +1,19 @@
 """Batched environments: ``make_env(env_id, num_envs)``.
 
-Which implementation runs, fastest first (measured on this project's 2-core machine,
-random actions, see benchmarks/env_throughput.py):
+Which implementation runs, fastest first (random actions: benchmarks/env_throughput.py,
+figures in docs/benchmarks.md):
 
 * a native numpy batch where one exists: Gymnasium's ``CartPoleVectorEnv`` (registered as
   CartPole-v1's ``vector_entry_point``), and this package's ``PendulumVectorEnv``;
 * ``SerialVectorEnv`` (a lean loop over ``gym.make`` envs) otherwise, and for fewer than
-  ``NATIVE_MIN_ENVS`` envs: a native batch pays 20 to 45 us of numpy overhead per step
-  call, several times one CartPole step (6.5 us).
+  ``NATIVE_MIN_ENVS`` envs: a native batch pays a fixed numpy overhead per step call,
+  several times one CartPole step.
 
 MuJoCo robots (Hopper-v5, HalfCheetah-v5, ...; ``pip install 'rlfoundations[mujoco]'``) have
 no native batch and take SerialVectorEnv (Hopper and Walker2d with the lean step of
-``rlfoundations.envs.lean``): at 1 to 8 envs it matched stepping the envs
-directly and beat SyncVectorEnv, and AsyncVectorEnv was 3 to 8x slower on the shared 2-core
-machine (benchmarks/mujoco_envs.py, docs/benchmarks.md). Rendering them headless needs
+``rlfoundations.envs.lean``): at 1 to 8 envs it matched stepping the envs directly and beat
+SyncVectorEnv, and AsyncVectorEnv was several times slower on a shared 2-core machine
+(benchmarks/mujoco_envs.py, docs/benchmarks.md). Rendering them headless needs
 ``prepare_rendering`` (MUJOCO_GL=egl).
 
 Every one of them follows Gymnasium 1.x's NEXT_STEP autoreset: the step after an episode
@@ -29,6 +29,7 @@ import gymnasium as gym
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from rlfoundations.envs.serial import SerialVectorEnv
+from rlfoundations.reference import forced
 
 NATIVE_MIN_ENVS = 4
 MUJOCO_EXTRA = "rlfoundations[mujoco]"
@@ -58,8 +59,14 @@ def prepare_rendering(env_id: str) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+OWN_NATIVE = ("Pendulum-v1",)
+"""Env ids with a numpy batch of this package's own (``rlfoundations.envs.pendulum``)."""
+
+
 def _native(env_id: str):
-    if env_id == "Pendulum-v1":
+    """This package's numpy batch for ``env_id``, or None (none, or the reference paths
+    forced: its reference is the serial loop over ``gym.make`` envs)."""
+    if env_id in OWN_NATIVE and not forced():
         from rlfoundations.envs.pendulum import PendulumVectorEnv
 
         return PendulumVectorEnv
@@ -112,7 +119,10 @@ def make_env(env_id: str, num_envs: int = 1, native: bool | None = None,
     ``native`` forces (True) or forbids (False) the numpy-batched implementation; None picks
     it when available and ``num_envs >= NATIVE_MIN_ENVS``. ``lean``: Hopper-v5 and Walker2d-v5
     step through ``rlfoundations.envs.lean`` (the same MDP bit for bit,
-    less Python per step); False: Gymnasium's own step. The envs are not reset here:
+    less Python per step); False: Gymnasium's own step. Under ``RLF_REFERENCE``
+    (``rlfoundations.reference``) both fast paths give way to their references: the serial
+    loop instead of this package's Pendulum batch, Gymnasium's step instead of the lean one
+    (Gymnasium's own CartPole batch is not one of ours and stays). The envs are not reset here:
     the rollout's first ``reset(seed=seed)`` seeds them (a SerialVectorEnv or Pendulum batch
     gives env i seed + i; Gymnasium's CartPoleVectorEnv draws all from one seeded RNG).
     """
@@ -165,10 +175,10 @@ def _build(env_id: str, spec, num_envs: int, native: bool | None, lean: bool,
         elif spec.vector_entry_point is not None:
             envs = gym.make_vec(env_id, num_envs, vectorization_mode="vector_entry_point",
                                 **kwargs)
-        elif native:
+        elif native and env_id not in OWN_NATIVE:
             raise ValueError(f"{env_id} has no native batched implementation")
     if envs is None:
-        if lean and needs_mujoco(spec):
+        if lean and needs_mujoco(spec) and not forced():
             from rlfoundations.envs.lean import lean_spec
 
             spec = lean_spec(spec) or spec

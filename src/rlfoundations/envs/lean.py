@@ -1,14 +1,14 @@
 """A lean ``step`` for two of Gymnasium's MuJoCo robots: Hopper-v5 and Walker2d-v5.
 
 Why by hand: around each physics step Gymnasium's own ``step`` spends almost as much time in
-small numpy calls as MuJoCo spends simulating. Hopper-v5, measured on this project's 2-core
-machine (benchmarks/lean_envs.py): 226 us a step, of which the physics is 122 us;
-``is_healthy`` runs twice (each time concatenating the state vector and reducing it),
-``np.clip`` goes through its Python wrapper, positions are flattened into copies. The lean
-step takes 185 us (Walker2d-v5: 213 -> 179). HalfCheetah-v5's own step has no health check
-and nothing comparable to win (a lean version measured the same, so there is none). No
-maintained package steps the v5 robots faster on a CPU (envpool ships its own v4-era MuJoCo
-envs, a different MDP).
+small numpy calls as MuJoCo spends simulating (benchmarks/lean_envs.py times the two steps,
+docs/benchmarks.md has the figures): ``is_healthy`` runs twice (each time concatenating the
+state vector and reducing it), ``np.clip`` goes through its Python wrapper, positions are
+flattened into copies. HalfCheetah-v5's own step has no health check and nothing comparable
+to win (a lean version measured the same, so there is none). No maintained package steps
+the v5 robots faster on a CPU (envpool ships its own v4-era MuJoCo envs, a different MDP).
+``make_env`` picks the lean class (``lean_spec``) unless told not to or ``RLF_REFERENCE``
+is set (``rlfoundations.reference``); Gymnasium's class is then the reference.
 
 What stays the same: these classes *are* Gymnasium's envs (subclasses, built by
 ``gym.make`` from the same spec, so the same model, reset, wrappers and time limit). Only
@@ -100,8 +100,8 @@ class LeanHopper(_LeanUpright, HopperEnv):
 
     def _healthy(self) -> bool:
         """Hopper's ``is_healthy`` adds: every state entry after the first two (qpos[2:],
-        qvel) strictly inside ``healthy_state_range``. Compared as Python floats (1.4 us
-        here, against 6 us for four array reductions): the same answer, NaN included."""
+        qvel) strictly inside ``healthy_state_range``. Compared as Python floats (cheaper
+        than four array reductions on so few entries): the same answer, NaN included."""
         if not super()._healthy():
             return False
         lo, hi = self._healthy_state_range

@@ -1,8 +1,8 @@
 """``SerialVectorEnv``: a lean loop over a few Gymnasium envs, with NEXT_STEP autoreset.
 
 Why by hand: Gymnasium's SyncVectorEnv copies and re-stacks every observation and merges
-info dicts on each step; at one CartPole env that measured about 44 us a step here,
-against 6.5 us for the env itself, so it dominated the lesson's one-env REINFORCE. This
+info dicts on each step; at one CartPole env that cost several times the env's own step
+(benchmarks/env_throughput.py), so it dominated the lesson's one-env REINFORCE. This
 class keeps SyncVectorEnv's semantics (seeding seed + i, NEXT_STEP autoreset: the step
 after an episode ends resets that env and returns reward 0) and drops the infos.
 """

@@ -10,12 +10,18 @@ out(s*A+a) += P_b(.|s,a) . V_b. Small models use a single block and a single thr
 There is no Python loop over states: the loops run over blocks and threads only.
 
 The interface is one class with one method, ``SweepOperator(P).matvec(x, out, init)``;
-``rlfoundations.mdp.bellman`` is its only user. The solvers never see it.
+its users are ``rlfoundations.mdp.bellman`` (every backup) and the iterative policy
+evaluation of ``rlfoundations.mdp.solvers``.
+
+Its reference is the plain scipy product ``init + P @ x``, which ``matvec`` runs instead
+under ``RLF_REFERENCE`` (``rlfoundations.reference``, asked per call). The two agree to
+rounding, not bit for bit: the kernel adds ``init`` first and then each block's terms,
+the reference sums the row and then adds ``init`` (tests/test_reference_switch.py compares them).
 
 scipy's C++ kernels (``csr_matvec``: y += A x in place, releasing the GIL; ``coo_tocsr``: a
 counting sort) are private scipy API. They are imported here and only here, and each has
 a public fallback (a scipy.sparse product, a csr_matrix constructor) that
-tests/test_mdp_model.py runs on every test run and compares with the fast path.
+tests/test_mdp_core.py runs on every test run and compares with the fast path.
 """
 
 from __future__ import annotations
@@ -25,6 +31,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.sparse as sp
+
+from rlfoundations.reference import forced
 
 try:  # private scipy kernels (module docstring); None selects the public fallbacks
     from scipy.sparse._sparsetools import coo_tocsr as _coo_tocsr
@@ -152,6 +160,8 @@ class SweepOperator:
     def matvec(self, x: np.ndarray, out: np.ndarray | None = None,
                init: np.ndarray | None = None) -> np.ndarray:
         """out = P @ x, or init + P @ x when ``init`` (n,) is given, shape (n,)."""
+        if forced():
+            return self.matvec_reference(x, out, init)
         n, S = self.shape
         self.calls += 1
         if self._auto and self.calls > self.AUTO_BLOCK_AFTER:
@@ -170,4 +180,15 @@ class SweepOperator:
                        for r0, r1 in self._rows]
             for f in futures:
                 f.result()
+        return out
+
+    def matvec_reference(self, x: np.ndarray, out: np.ndarray | None = None,
+                         init: np.ndarray | None = None) -> np.ndarray:
+        """``matvec`` as one public scipy product: init + P @ x, no threads, no blocks."""
+        y = self._P @ np.asarray(x, dtype=np.float64)
+        if init is not None:
+            y += init
+        if out is None:
+            return y
+        np.copyto(out, y)
         return out

@@ -1,0 +1,180 @@
+"""Each fast path on and off, end to end, on the runs it exists for: the ratio of times.
+
+    python benchmarks/fast_paths.py [--repeats 5] [--only hopper pendulum ...]
+
+A fast path earns its place by what it wins on a whole run, not on its own loop. For each
+run below, every repeat times the run with every fast path on ("all fast") and then once
+with each of its paths off alone (its reference taken instead), interleaved, so that a
+shared machine's load falls on all of them alike; the table shows medians over the
+repeats of the wall time and of the process's CPU time, and the gain of each path: the
+median time with it off over the median time with all on (1.10: the path saves 10%).
+
+Runs (a fixed small budget each; the first update's warm-up is included in every variant):
+
+* ``hopper``: PPO Hopper-v5, its built-in preset (one env, 2048 steps an update, normalized
+  observations and rewards), 4 updates: the lean env, the one-env collector, the one-env
+  reward scaler, the one-row running statistics, the numpy actor, discounted_cumsum's
+  filters; and the fast PPO update (the ``fast_update`` setting: measured, not switched
+  here).
+* ``pendulum``: PPO Pendulum-v1, its built-in preset (4 envs), 6 updates: the Pendulum
+  vector env, the numpy actor, discounted_cumsum's filters.
+* ``reinforce``: REINFORCE CartPole-v1 (the lesson's one env), 200 episodes: the one-episode
+  collector, the numpy actor, discounted_cumsum's filters.
+* ``ppo-cartpole``: PPO CartPole-v1, its built-in preset, 4 updates: the numpy actor,
+  discounted_cumsum's filters.
+* ``mdp``: value iteration on a random sparse MDP (S = 200,000, A = 5, 20 successors per
+  (s, a), gamma 0.95, tol 1e-6): the sweep kernel against its reference, the plain scipy
+  product.
+
+A path is switched off by pointing its choice at its reference (``off`` below), the same
+choice that ``RLF_REFERENCE=1`` makes for all of them at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import platform
+import statistics
+import subprocess
+import time
+from collections.abc import Callable
+from unittest import mock
+
+import _path  # noqa: F401  (before any import of mujoco: benchmarks/mujoco.py would shadow it)
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from rlfoundations import advantages, envs, nn, normalization, rollout
+from rlfoundations.mdp import TabularMDP, value_iteration
+from rlfoundations.mdp.kernel import SweepOperator
+from rlfoundations.trainer import Trainer, settings_for
+
+
+def _rms_update_reference(self, x):
+    """RunningMeanStd.update without its one-row shortcut (the batch moments always)."""
+    x = np.asarray(x, dtype=np.float64)
+    self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
+
+
+OFF: dict[str, Callable[[], contextlib.AbstractContextManager]] = {
+    "lean env": lambda: mock.patch("rlfoundations.envs.lean.lean_spec", lambda spec: None),
+    "Pendulum vector env": lambda: mock.patch.object(envs, "_native", lambda env_id: None),
+    "one-env collector": lambda: mock.patch.object(
+        rollout.Collector, "_one_env_steps", rollout.Collector._batched_steps),
+    "one-episode collector": lambda: mock.patch.object(
+        rollout.Collector, "_one_episode", rollout.Collector._batched_episodes),
+    "one-env reward scaler": lambda: mock.patch.object(
+        normalization.RewardScaler, "_scale_one_env", normalization.RewardScaler._scale_steps),
+    "one-row running stats": lambda: mock.patch.object(
+        normalization.RunningMeanStd, "update", _rms_update_reference),
+    "numpy actor": lambda: mock.patch.object(nn, "NumpyActor", nn.TorchActor),
+    "discounted_cumsum filters": lambda: mock.patch.object(
+        advantages, "discounted_cumsum", advantages.discounted_cumsum_reference),
+    "sweep kernel": lambda: mock.patch.object(SweepOperator, "matvec",
+                                              SweepOperator.matvec_reference),
+}
+"""Path -> a context manager under which that path takes its reference."""
+
+
+def train(algo: str, env: str, budget: dict, **extra) -> Callable[[], object]:
+    def run():
+        s = settings_for(algo, env=env, save=False, quiet=True, eval_every=0,
+                         eval_episodes=1, seed=0, torch_threads=1, **budget, **extra)
+        return Trainer(s).run()
+    return run
+
+
+def _random_mdp(S: int, A: int = 5, K: int = 20, gamma: float = 0.95) -> TabularMDP:
+    rng = np.random.default_rng(0)
+    n = S * A
+    cols = np.sort(rng.integers(0, S, size=(n, K), dtype=np.int32), axis=1)
+    probs = rng.random((n, K))
+    probs /= probs.sum(axis=1, keepdims=True)
+    P = sp.csr_matrix((probs.ravel(), cols.ravel(), np.arange(0, n * K + 1, K)),
+                      shape=(n, S))
+    return TabularMDP(P, rng.random((S, A)), gamma)
+
+
+def solve(S: int) -> Callable[[], object]:
+    mdp = _random_mdp(S)
+
+    def run():
+        return value_iteration(mdp.with_gamma(mdp.gamma), tol=1e-6)  # a fresh kernel each
+    return run
+
+
+MDP_STATES = 200_000
+HOPPER_BUDGET = {"total_timesteps": 4 * 2048}
+RUNS: dict[str, tuple[Callable[[], Callable[[], object]], list[str]]] = {
+    "hopper": (lambda: train("ppo", "Hopper-v5", HOPPER_BUDGET),
+               ["lean env", "one-env collector", "one-env reward scaler",
+                "one-row running stats", "numpy actor", "discounted_cumsum filters",
+                "PPO fast update (setting)"]),
+    "pendulum": (lambda: train("ppo", "Pendulum-v1", {"total_timesteps": 6 * 4 * 256}),
+                 ["Pendulum vector env", "numpy actor", "discounted_cumsum filters"]),
+    "reinforce": (lambda: train("reinforce", "CartPole-v1", {"episodes": 200}),
+                  ["one-episode collector", "numpy actor", "discounted_cumsum filters"]),
+    "ppo-cartpole": (lambda: train("ppo", "CartPole-v1", {"total_timesteps": 4 * 8 * 128}),
+                     ["numpy actor", "discounted_cumsum filters"]),
+    "mdp": (lambda: solve(MDP_STATES), ["sweep kernel"]),
+}
+
+
+def _timed(fn: Callable[[], object]) -> tuple[float, float]:
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def bench(name: str, repeats: int) -> list[tuple[str, str, float, float, float, float]]:
+    make, paths = RUNS[name]
+    fn = make()
+    slow_update = train("ppo", "Hopper-v5", HOPPER_BUDGET, fast_update=False)
+    times: dict[str, list[tuple[float, float]]] = {"all fast": [], **{p: [] for p in paths}}
+    fn()  # warm-up: imports, first-call costs
+    for _ in range(repeats):
+        times["all fast"].append(_timed(fn))
+        for p in paths:
+            if p == "PPO fast update (setting)":
+                times[p].append(_timed(slow_update))
+                continue
+            with OFF[p]():
+                times[p].append(_timed(fn))
+    med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v))
+           for k, v in times.items()}
+    base_w, base_c = med["all fast"]
+    return [(name, k, w, c, w / base_w, c / base_c) for k, (w, c) in med.items()]
+
+
+def machine() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        model = next(line.split(":", 1)[1].strip() for line in out.splitlines()
+                     if line.startswith("Model name"))
+    except (OSError, subprocess.CalledProcessError, StopIteration):
+        model = platform.processor() or "unknown"
+    return (f"{model}; torch CPU capability {torch.backends.cpu.get_cpu_capability()}; "
+            f"torch {torch.__version__}, numpy {np.__version__}; "
+            f"{len(__import__('os').sched_getaffinity(0))} CPUs")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--only", nargs="*", choices=sorted(RUNS), default=sorted(RUNS))
+    args = ap.parse_args(argv)
+    print(f"machine: {machine()}")
+    print(f"date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
+          f"repeats: {args.repeats}\n")
+    print("| run | variant | wall s | CPU s | gain (wall) | gain (CPU) |")
+    print("|---|---|---:|---:|---:|---:|")
+    for name in args.only:
+        for run, variant, w, c, gw, gc in bench(name, args.repeats):
+            off = variant if variant == "all fast" else f"{variant} off"
+            print(f"| {run} | {off} | {w:.2f} | {c:.2f} | {gw:.2f} | {gc:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
