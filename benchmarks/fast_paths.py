@@ -3,27 +3,33 @@
     python benchmarks/fast_paths.py [--repeats 5] [--only hopper pendulum ...]
 
 A fast path earns its place by what it wins on a whole run, not on its own loop. For each
-run below, every repeat times the run with every fast path on ("all fast") and then once
-with each of its paths off alone (its reference taken instead), interleaved, so that a
-shared machine's load falls on all of them alike; the table shows medians over the
+run below, every repeat times the run with every fast path on ("all fast") and once with each of its
+paths off alone (its reference taken instead), in a shuffled order, so that a shared
+machine's load falls on all of them alike; the table shows medians over the
 repeats of the wall time and of the process's CPU time, and the gain of each path: the
-median time with it off over the median time with all on (1.10: the path saves 10%).
+median time with it off over the median time with all on (1.10: the path saves 10%). The
+row "all fast, again" is the same run timed as one more variant: its ratio, which should
+be 1.00, shows how far the machine's noise moves a ratio. On a loaded machine the CPU
+time is the figure to read (the wall time also counts the other processes' turns).
 
 Runs (a fixed small budget each; the first update's warm-up is included in every variant):
 
 * ``hopper``: PPO Hopper-v5, its built-in preset (one env, 2048 steps an update, normalized
-  observations and rewards), 4 updates: the lean env, the one-env collector, the one-env
-  reward scaler, the one-row running statistics, the numpy actor, discounted_cumsum's
-  filters; and the fast PPO update (the ``fast_update`` setting: measured, not switched
-  here).
+  observations and rewards), 4 updates: the lean env, the one-env collector, the one-row
+  running statistics, the numpy actor; and the fast PPO update
+  (the ``fast_update`` setting: measured, not switched here).
 * ``pendulum``: PPO Pendulum-v1, its built-in preset (4 envs), 6 updates: the Pendulum
-  vector env, the numpy actor, discounted_cumsum's filters.
+  vector env, the numpy actor.
+* ``a2c-pendulum``, ``reinforce-pendulum``: A2C (16 envs, 8 updates) and REINFORCE (16
+  envs, 3 updates) on Pendulum-v1, their built-in presets: the Pendulum vector env, the
+  numpy actor.
 * ``reinforce``: REINFORCE CartPole-v1 (the lesson's one env), 200 episodes: the one-episode
-  collector, the numpy actor, discounted_cumsum's filters.
-* ``ppo-cartpole``: PPO CartPole-v1, its built-in preset, 4 updates: the numpy actor,
-  discounted_cumsum's filters.
-* ``mdp``: value iteration on a random sparse MDP (S = 200,000, A = 5, 20 successors per
-  (s, a), gamma 0.95, tol 1e-6): the sweep kernel against its reference, the plain scipy
+  collector, the numpy actor.
+* ``ppo-cartpole``: PPO CartPole-v1, its built-in preset (8 envs), 16 updates: the numpy
+  actor.
+* ``mdp``: value iteration on a random sparse MDP (``--mdp-states`` S, default 1,000,000;
+  A = 5, 20 successors per (s, a), gamma 0.95, tol 1e-6; a fresh model each time, so the
+  kernel's build is counted): the sweep kernel against its reference, the plain scipy
   product.
 
 A path is switched off by pointing its choice at its reference (``off`` below), the same
@@ -35,6 +41,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import platform
+import random
 import statistics
 import subprocess
 import time
@@ -46,7 +53,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from rlfoundations import advantages, envs, nn, normalization, rollout
+from rlfoundations import envs, nn, normalization, rollout
 from rlfoundations.mdp import TabularMDP, value_iteration
 from rlfoundations.mdp.kernel import SweepOperator
 from rlfoundations.trainer import Trainer, settings_for
@@ -65,13 +72,9 @@ OFF: dict[str, Callable[[], contextlib.AbstractContextManager]] = {
         rollout.Collector, "_one_env_steps", rollout.Collector._batched_steps),
     "one-episode collector": lambda: mock.patch.object(
         rollout.Collector, "_one_episode", rollout.Collector._batched_episodes),
-    "one-env reward scaler": lambda: mock.patch.object(
-        normalization.RewardScaler, "_scale_one_env", normalization.RewardScaler._scale_steps),
     "one-row running stats": lambda: mock.patch.object(
         normalization.RunningMeanStd, "update", _rms_update_reference),
     "numpy actor": lambda: mock.patch.object(nn, "NumpyActor", nn.TorchActor),
-    "discounted_cumsum filters": lambda: mock.patch.object(
-        advantages, "discounted_cumsum", advantages.discounted_cumsum_reference),
     "sweep kernel": lambda: mock.patch.object(SweepOperator, "matvec",
                                               SweepOperator.matvec_reference),
 }
@@ -105,19 +108,25 @@ def solve(S: int) -> Callable[[], object]:
     return run
 
 
-MDP_STATES = 200_000
+FAST_UPDATE = "PPO fast update (setting)"
+AGAIN = "all fast, again"
+"""The same run under another name: its ratio is the noise floor of the table."""
+MDP_STATES = 1_000_000
 HOPPER_BUDGET = {"total_timesteps": 4 * 2048}
 RUNS: dict[str, tuple[Callable[[], Callable[[], object]], list[str]]] = {
     "hopper": (lambda: train("ppo", "Hopper-v5", HOPPER_BUDGET),
-               ["lean env", "one-env collector", "one-env reward scaler",
-                "one-row running stats", "numpy actor", "discounted_cumsum filters",
-                "PPO fast update (setting)"]),
+               ["lean env", "one-env collector", "one-row running stats", "numpy actor",
+                FAST_UPDATE]),
     "pendulum": (lambda: train("ppo", "Pendulum-v1", {"total_timesteps": 6 * 4 * 256}),
-                 ["Pendulum vector env", "numpy actor", "discounted_cumsum filters"]),
+                 ["Pendulum vector env", "numpy actor"]),
+    "a2c-pendulum": (lambda: train("a2c", "Pendulum-v1", {"total_timesteps": 8 * 16 * 64}),
+                     ["Pendulum vector env", "numpy actor"]),
+    "reinforce-pendulum": (lambda: train("reinforce", "Pendulum-v1", {"episodes": 3 * 16}),
+                           ["Pendulum vector env", "numpy actor"]),
     "reinforce": (lambda: train("reinforce", "CartPole-v1", {"episodes": 200}),
-                  ["one-episode collector", "numpy actor", "discounted_cumsum filters"]),
+                  ["one-episode collector", "numpy actor"]),
     "ppo-cartpole": (lambda: train("ppo", "CartPole-v1", {"total_timesteps": 4 * 8 * 128}),
-                     ["numpy actor", "discounted_cumsum filters"]),
+                     ["numpy actor"]),
     "mdp": (lambda: solve(MDP_STATES), ["sweep kernel"]),
 }
 
@@ -128,24 +137,36 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def bench(name: str, repeats: int) -> list[tuple[str, str, float, float, float, float]]:
+def bench(name: str, repeats: int, skip: set[str], rng: random.Random
+          ) -> list[tuple[str, str, float, float, float, float]]:
     make, paths = RUNS[name]
     fn = make()
-    slow_update = train("ppo", "Hopper-v5", HOPPER_BUDGET, fast_update=False)
-    times: dict[str, list[tuple[float, float]]] = {"all fast": [], **{p: [] for p in paths}}
+    variants: dict[str, Callable[[], tuple[float, float]]] = {
+        "all fast": lambda: _timed(fn), AGAIN: lambda: _timed(fn)}
+    for p in paths:
+        if p in skip:
+            continue
+        if p == FAST_UPDATE:
+            slow = train("ppo", "Hopper-v5", HOPPER_BUDGET, fast_update=False)
+            variants[p] = lambda slow=slow: _timed(slow)
+        else:
+            variants[p] = lambda p=p: _off(p, fn)
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
     fn()  # warm-up: imports, first-call costs
     for _ in range(repeats):
-        times["all fast"].append(_timed(fn))
-        for p in paths:
-            if p == "PPO fast update (setting)":
-                times[p].append(_timed(slow_update))
-                continue
-            with OFF[p]():
-                times[p].append(_timed(fn))
+        order = list(variants)
+        rng.shuffle(order)  # no variant always first (or last) in a repeat
+        for k in order:
+            times[k].append(variants[k]())
     med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v))
            for k, v in times.items()}
     base_w, base_c = med["all fast"]
     return [(name, k, w, c, w / base_w, c / base_c) for k, (w, c) in med.items()]
+
+
+def _off(path: str, fn: Callable[[], object]) -> tuple[float, float]:
+    with OFF[path]():
+        return _timed(fn)
 
 
 def machine() -> str:
@@ -164,15 +185,20 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--only", nargs="*", choices=sorted(RUNS), default=sorted(RUNS))
+    ap.add_argument("--skip", nargs="*", default=[], choices=sorted({*OFF, FAST_UPDATE}),
+                    help="paths not to time")
+    ap.add_argument("--mdp-states", type=int, default=MDP_STATES)
     args = ap.parse_args(argv)
+    RUNS["mdp"] = (lambda: solve(args.mdp_states), RUNS["mdp"][1])
+    rng = random.Random(0)
     print(f"machine: {machine()}")
     print(f"date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
           f"repeats: {args.repeats}\n")
     print("| run | variant | wall s | CPU s | gain (wall) | gain (CPU) |")
     print("|---|---|---:|---:|---:|---:|")
     for name in args.only:
-        for run, variant, w, c, gw, gc in bench(name, args.repeats):
-            off = variant if variant == "all fast" else f"{variant} off"
+        for run, variant, w, c, gw, gc in bench(name, args.repeats, set(args.skip), rng):
+            off = variant if variant in ("all fast", AGAIN) else f"{variant} off"
             print(f"| {run} | {off} | {w:.2f} | {c:.2f} | {gw:.2f} | {gc:.2f} |", flush=True)
 
 

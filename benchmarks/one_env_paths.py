@@ -1,11 +1,10 @@
-"""The one-env fast paths against their references, side by side (issue 8): CPU us per step.
+"""The one-env collector against its reference, side by side: CPU us per step.
 
     python benchmarks/one_env_paths.py [--repeats 8]
 
-* ``Collector._one_env_steps`` against ``Collector._batched_steps``: 512-step rollouts of
-  Hopper-v5 at the Zoo's settings (the policy and normalizer of that preset, lean env);
-* ``RewardScaler.scale_rollout`` at one env (Python floats) against calling the scaler at
-  every step (its reference), on 512 random rewards.
+``Collector._one_env_steps`` against ``Collector._batched_steps``: 512-step rollouts of
+Hopper-v5 at the Zoo's settings (the policy and normalizer of that preset, lean env).
+benchmarks/fast_paths.py measures what it wins end to end.
 
 Each repeat times both in turn (interleaved); the table shows medians of this thread's CPU
 time.
@@ -18,9 +17,7 @@ import statistics
 import time
 
 import _path  # noqa: F401  (before any import of mujoco: benchmarks/mujoco.py would shadow it)
-import numpy as np
 
-from rlfoundations.normalization import RewardScaler
 from rlfoundations.trainer import Trainer, settings_for
 
 
@@ -31,27 +28,15 @@ def main(argv: list[str] | None = None) -> None:
     s = settings_for("ppo", env="Hopper-v5", preset=str(_path.HERE / "presets" /
                      "zoo-ppo-Hopper-v5.json"), save=False, quiet=True, eval_episodes=1)
     col = Trainer(s).collector
-    rng = np.random.default_rng(0)
-    rewards = rng.normal(size=(512, 1))
-    dones, valid = rng.random((512, 1)) < 0.01, np.ones((512, 1), bool)
-    fast_scaler, ref_scaler = RewardScaler(1, 0.99), RewardScaler(1, 0.99)
-    times: dict[str, list[float]] = {k: [] for k in ("one_env", "batched", "scale1", "scale")}
+    times: dict[str, list[float]] = {k: [] for k in ("one_env", "batched")}
     for _ in range(args.repeats):
         for name, f in (("one_env", col._one_env_steps), ("batched", col._batched_steps)):
             start = time.thread_time()
             b = f(512)
             times[name].append((time.thread_time() - start) / b.num_steps * 1e6)
-        start = time.thread_time()
-        fast_scaler.scale_rollout(rewards, dones, valid)
-        times["scale1"].append((time.thread_time() - start) / 512 * 1e6)
-        start = time.thread_time()
-        for t in range(512):
-            ref_scaler(rewards[t], dones[t], valid[t])
-        times["scale"].append((time.thread_time() - start) / 512 * 1e6)
     m = {k: statistics.median(v) for k, v in times.items()}
     print("| path | fast (us/step) | reference (us/step) |\n|---|---:|---:|")
     print(f"| Hopper-v5 collection | {m['one_env']:.0f} | {m['batched']:.0f} |")
-    print(f"| reward scaling | {m['scale1']:.1f} | {m['scale']:.1f} |")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from rlfoundations.advantages import discounted_cumsum, discounted_cumsum_reference, gae, normalize
+from rlfoundations.advantages import discounted_cumsum, gae, normalize
 
 
 def lesson_returns(rewards, gamma):
@@ -109,11 +109,11 @@ def test_gae_truncation_bootstraps_but_stops_the_trace():
 
 
 @pytest.mark.parametrize("layout", ["episodic", "carried", "segments", "one env"])
-def test_discounted_cumsum_fast_path_matches_the_reference_loop(layout):
-    """Each fast path against discounted_cumsum_reference, bit for bit: lfilter over all
-    columns (episodic layout: nothing after a column's first done), the loop (many episodes
-    carried across the batch), one filter per episode segment (a few ends within a long
-    batch, some columns without any), and one env with one end (a robot's rollout)."""
+def test_discounted_cumsum_is_the_recursion_in_every_rollout_layout(layout):
+    """The vectorized loop against the recursion written out per column in Python floats,
+    bit for bit: the episodic layout (nothing after a column's first done), many episodes
+    carried across the batch, a few ends within a long batch (some columns without any),
+    and one env with one end (a robot's rollout)."""
     rng = np.random.default_rng(0)
     T, N = {"segments": (200, 5), "one env": (512, 1)}.get(layout, (40, 6))
     x = rng.normal(size=(T, N))
@@ -129,10 +129,16 @@ def test_discounted_cumsum_fast_path_matches_the_reference_loop(layout):
     elif layout == "one env":
         done = np.zeros((T, N), dtype=bool)
         done[300, 0] = True
-    fast = discounted_cumsum(x, 0.9, done)
-    np.testing.assert_array_equal(fast, discounted_cumsum_reference(x, 0.9, done))
+    expected = np.zeros((T, N))
+    for j in range(N):
+        acc = 0.0
+        for t in range(T - 1, -1, -1):
+            acc = float(x[t, j]) + 0.9 * (0.0 if done[t, j] else 1.0) * acc
+            expected[t, j] = acc
+    got = discounted_cumsum(x, 0.9, done)
+    np.testing.assert_array_equal(got, expected)
     if layout != "episodic":  # resets matter here: ignoring them gives another answer
-        assert not np.allclose(fast, discounted_cumsum_reference(x, 0.9))
+        assert not np.allclose(got, discounted_cumsum(x, 0.9))
 
 
 def test_gae_with_lambda_one_and_no_value_is_the_lessons_return():

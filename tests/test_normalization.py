@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 
@@ -168,27 +170,48 @@ def test_reward_scaler_rollout_matches_step_by_step_and_keeps_inputs():
     assert not np.allclose(out, rewards)
 
 
+def _scaler_by_hand(state: dict, gamma, eps, clip, train, rewards, dones, valid):
+    """One env's scaler written out in Python floats: G <- gamma G + r, Chan's merge of the
+    one-sample batch G (batch variance 0), r / sqrt(Var[G] + eps) clipped, G <- 0 at a done.
+    Returns the scaled rewards and the new (G, mean, var, count)."""
+    G, mean, var, count = state["G"], state["mean"], state["var"], state["count"]
+    out = []
+    for r, done, v in zip(rewards, dones, valid, strict=True):
+        if train and v:
+            G = G * gamma + r
+            total = count + 1
+            delta = G - mean
+            m2 = var * count + 0.0 + delta * delta * (count / total)
+            mean = mean + delta * (1 / total)
+            var = m2 / total
+            count = total
+        out.append(min(max(r / math.sqrt(var + eps), -clip), clip))
+        if done:
+            G = 0.0
+    return out, {"G": G, "mean": mean, "var": var, "count": count}
+
+
 @pytest.mark.parametrize("with_valid", [True, False])
-def test_reward_scaler_one_env_fast_path_is_the_step_by_step_scaler_bit_for_bit(with_valid):
-    """scale_rollout's Python-float path for one env against __call__ at every step: the
-    outputs and the state after three rollouts, exactly; the clip is reached both ways."""
+def test_reward_scaler_at_one_env_is_its_formulas_bit_for_bit(with_valid):
+    """scale_rollout at one env against the formulas in Python floats: the outputs and the
+    state after three rollouts, exactly, frozen for the last; the clip is reached both ways."""
     rng = np.random.default_rng(4)
-    a, b = RewardScaler(1, 0.99, clip=0.3), RewardScaler(1, 0.99, clip=0.3)
+    a = RewardScaler(1, 0.99, clip=0.3)
+    state = {"G": 0.0, "mean": 0.0, "var": 1.0, "count": 1e-4}
     outs = []
     for k in range(3):
         rewards = rng.normal(0.0, 3.0, size=(300, 1))
         dones = rng.random((300, 1)) < 0.02
         valid = rng.random((300, 1)) < 0.95 if with_valid else None
         out = a.scale_rollout(rewards, dones, valid)
-        ref = np.stack([b(rewards[t], dones[t], None if valid is None else valid[t])
-                        for t in range(300)])
-        np.testing.assert_array_equal(out, ref)
+        ref, state = _scaler_by_hand(state, 0.99, 1e-8, 0.3, k < 2, rewards[:, 0].tolist(),
+                                     dones[:, 0].tolist(),
+                                     [True] * 300 if valid is None else valid[:, 0].tolist())
+        np.testing.assert_array_equal(out[:, 0], ref)
         outs.append(out)
-        for key, value in a.state_dict().items():
-            np.testing.assert_array_equal(value, b.state_dict()[key])
-            assert value.dtype == b.state_dict()[key].dtype
-        if k == 1:  # frozen: neither moves
+        assert a.returns[0] == state["G"] and a.rms.count == state["count"]
+        assert a.rms.mean == state["mean"] and a.rms.var == state["var"]
+        if k == 1:  # frozen: the statistics do not move
             a.eval()
-            b.eval()
     outs = np.concatenate(outs)
     assert (outs == 0.3).sum() >= 5 and (outs == -0.3).sum() >= 5

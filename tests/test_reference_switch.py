@@ -5,10 +5,9 @@ same results both ways on the same seeds.
 What "the same" means, per twin (the table in ``rlfoundations.reference``):
 
 * bit for bit, where the fast path promises it: the lean MuJoCo step, the one-env
-  collectors, the one-env reward scaler, the one-row running statistics,
-  ``discounted_cumsum``'s filters. The runs of ``EXACT`` force the reference paths with the
-  twins that do not promise it held on their fast side, and compare hashes of every
-  parameter and every logged metric.
+  collectors, the one-row running statistics. The runs of ``EXACT`` force the reference
+  paths with the twins that do not promise it held on their fast side, and compare hashes
+  of every parameter and every logged metric.
 * to a stated tolerance, where it does not: the numpy actor (float32 matrix products summed
   in another order than torch's), the Pendulum vector env (rewards off by an ulp), the
   sweep kernel (init added first, not last), the fast PPO update. The runs of ``CLOSE``
@@ -26,7 +25,7 @@ import pytest
 import scipy.sparse as sp
 import torch
 
-from rlfoundations import advantages, envs, nn, normalization, reference, rollout
+from rlfoundations import envs, nn, normalization, reference, rollout
 from rlfoundations.envs.pendulum import PendulumVectorEnv
 from rlfoundations.envs.serial import SerialVectorEnv
 from rlfoundations.mdp import TabularMDP, policy_evaluation, value_iteration
@@ -101,18 +100,6 @@ def test_one_env_collectors_give_way_to_the_batched_ones(monkeypatch, fast, call
     assert got.episode_returns == expected.episode_returns
 
 
-def test_one_env_reward_scaler_gives_way_to_the_step_by_step_scaler(monkeypatch):
-    rng = np.random.default_rng(0)
-    rewards, dones = rng.normal(size=(300, 1)), rng.random((300, 1)) < 0.05
-    valid = rng.random((300, 1)) < 0.95
-    expected = normalization.RewardScaler(1, 0.99).scale_rollout(rewards, dones, valid)
-    monkeypatch.setattr(normalization.RewardScaler, "_scale_one_env", _refuse)
-    with reference_paths():
-        scaler = normalization.RewardScaler(1, 0.99)
-        got = scaler.scale_rollout(rewards, dones, valid)
-    np.testing.assert_array_equal(got, expected)  # promised bit for bit
-
-
 def test_one_row_running_stats_give_way_to_the_batch_moments(monkeypatch):
     rows = np.random.default_rng(1).normal(size=(50, 1, 3))
     fast = normalization.RunningMeanStd(3)
@@ -133,18 +120,6 @@ def test_one_row_running_stats_give_way_to_the_batch_moments(monkeypatch):
     assert set(seen) == {np.ndarray}  # x.var(axis=0), not the shortcut's 0.0
     np.testing.assert_array_equal(ref.mean, fast.mean)
     np.testing.assert_array_equal(ref.var, fast.var)
-
-
-def test_discounted_cumsum_gives_way_to_the_loop(monkeypatch):
-    rng = np.random.default_rng(2)
-    x, done = rng.normal(size=(64, 3)), rng.random((64, 3)) < 0.02
-    expected = [advantages.discounted_cumsum(x, 0.9, done), advantages.discounted_cumsum(x, 0.9)]
-    monkeypatch.setattr(advantages, "_filter", _refuse)
-    monkeypatch.setattr(advantages, "_segments", _refuse)
-    with reference_paths():
-        got = [advantages.discounted_cumsum(x, 0.9, done), advantages.discounted_cumsum(x, 0.9)]
-    for g, e in zip(got, expected, strict=True):
-        np.testing.assert_array_equal(g, e)  # promised bit for bit
 
 
 def test_numpy_actor_gives_way_to_the_torch_actor():
@@ -205,7 +180,7 @@ EXACT = [  # (algo, env, settings, the twins held fast: they do not promise bit 
 def test_learning_runs_agree_bit_for_bit_on_the_exact_twins(monkeypatch, algo, env, settings,
                                                            held):
     """Every parameter and logged metric equal: the reference paths that promise the same
-    floats (lean env, collectors, scaler, running stats, discounted_cumsum) give them."""
+    floats (lean env, collectors, running stats) give them."""
     if env == "Hopper-v5":
         pytest.importorskip("mujoco")
     fast = _run(algo, env, **settings)

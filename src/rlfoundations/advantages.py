@@ -20,9 +20,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.signal import lfilter
-
-from rlfoundations.reference import forced
 
 if TYPE_CHECKING:  # torch only for the annotation: this module is shared with the tabular side
     import torch
@@ -35,74 +32,9 @@ def discounted_cumsum(x: np.ndarray, discount: float,
     The one discounted sum of the package: with x = r and discount = gamma it is the lesson's
     return G_t = sum_{k>=0} gamma^k r_{t+k} within each episode (``done`` marks an
     episode's last step, so the sum restarts there); with x = delta and discount =
-    gamma lambda it is GAE (:func:`gae`).
-
-    Fast paths, each the same float operations as the loop (x_t + discount y_{t+1}, in the
-    same order), so the same numbers bit for bit; a test checks them against
-    :func:`discounted_cumsum_reference`:
-
-    - no done before the last step: one linear filter over all columns
-      (``scipy.signal.lfilter``, no Python loop);
-    - a few episode ends within the batch (the steps layout, episodes carried across
-      batches: a 512-step rollout of a 1000-step robot episode has at most one): one filter
-      for the columns without a reset and one per episode segment of the others;
-    - x zero after the first done of every column (the episodic layout: each column one
-      episode from t = 0, then padding): the resets change nothing, one filter again;
-    - otherwise (many short episodes) the plain loop over t, vectorized over the columns.
-
-    ``RLF_REFERENCE`` (``rlfoundations.reference``) takes the loop always.
+    gamma lambda it is GAE (:func:`gae`). The loop exactly as written, backwards over t and
+    vectorized over the other axes (envs).
     """
-    if forced():
-        return discounted_cumsum_reference(x, discount, done)
-    x = np.asarray(x, dtype=np.float64)
-    if done is None or x.shape[0] < 2 or not x.size:
-        return _filter(x, discount)
-    done = np.asarray(done, dtype=bool)
-    T = x.shape[0]
-    cuts = done[:-1].reshape(T - 1, -1)   # a done at t < T - 1 stops y_{t+1} flowing into y_t
-    n_cuts = int(np.count_nonzero(cuts))
-    if not n_cuts:
-        return _filter(x, discount)
-    if SEGMENT_COST * (n_cuts + 1) <= T:
-        return _segments(x, discount, cuts)
-    ended = np.logical_or.accumulate(done, axis=0)  # at or after the first done
-    after = np.zeros_like(ended)
-    after[1:] = ended[:-1]
-    if not np.any(x[after]):
-        return _filter(x, discount)
-    return discounted_cumsum_reference(x, discount, done)
-
-
-def _segments(x: np.ndarray, discount: float, cuts: np.ndarray) -> np.ndarray:
-    """One filter over the columns without a cut, one per episode segment of the others."""
-    T = x.shape[0]
-    x2 = x.reshape(T, -1)
-    y = np.empty_like(x2)
-    cut_cols = cuts.any(axis=0)
-    if not cut_cols.all():
-        y[:, ~cut_cols] = _filter(x2[:, ~cut_cols], discount)
-    for j in np.flatnonzero(cut_cols):
-        a = T
-        for t in np.flatnonzero(cuts[:, j])[::-1]:  # segments [t + 1, a), last first
-            y[t + 1:a, j] = _filter(x2[t + 1:a, j], discount)
-            a = t + 1
-        y[:a, j] = _filter(x2[:a, j], discount)
-    return y.reshape(x.shape)
-
-
-SEGMENT_COST = 8
-"""Loop steps that one segment's filter call is worth: the loop takes about 2 us a step (1.1
-ms for 512 steps on one env), a filter call and its slicing 7 to 15 us. Below it, the loop."""
-
-
-def _filter(x: np.ndarray, discount: float) -> np.ndarray:
-    """y_t = x_t + discount y_{t+1} along axis 0, y_T = 0: a one-pole filter run backwards."""
-    return lfilter([1.0], [1.0, -float(discount)], x[::-1], axis=0)[::-1]
-
-
-def discounted_cumsum_reference(x: np.ndarray, discount: float,
-                                done: np.ndarray | None = None) -> np.ndarray:
-    """y_t = x_t + discount (1 - done_t) y_{t+1}, the loop exactly as written (reference)."""
     x = np.asarray(x, dtype=np.float64)
     carry = np.ones(x.shape) if done is None else 1.0 - np.asarray(done, dtype=np.float64)
     y = np.zeros(x.shape, dtype=np.float64)

@@ -15,7 +15,6 @@ count of 1e-4 with mean 0 and variance 1), so a run with ``normalize_obs`` and
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -233,58 +232,13 @@ class RewardScaler(_Switch):
 
     def scale_rollout(self, rewards: np.ndarray, dones: np.ndarray,
                       valid: np.ndarray | None = None) -> np.ndarray:
-        """The same, step by step over a rollout (T, N) -> (T, N): identical to calling the
-        scaler at every step as the envs produced them (a loop over T, never over envs).
-        One env takes the fast path ``_scale_one_env`` unless ``RLF_REFERENCE`` is set."""
+        """The same, step by step over a rollout (T, N) -> (T, N): the scaler called at every
+        step as the envs produced them (a loop over T, never over envs)."""
         rewards = np.asarray(rewards)
-        if (self.num_envs == 1 and rewards.ndim == 2 and rewards.shape[1] == 1
-                and not forced()):
-            return self._scale_one_env(rewards, dones, valid)
-        return self._scale_steps(rewards, dones, valid)
-
-    def _scale_steps(self, rewards: np.ndarray, dones: np.ndarray,
-                     valid: np.ndarray | None) -> np.ndarray:
-        """``scale_rollout`` as the scaler called at every step (the reference)."""
         out = np.empty(rewards.shape, np.float64)
         for t in range(rewards.shape[0]):
             out[t] = self(rewards[t], dones[t], None if valid is None else valid[t])
         return out
-
-    def _scale_one_env(self, rewards: np.ndarray, dones: np.ndarray,
-                       valid: np.ndarray | None) -> np.ndarray:
-        """``scale_rollout`` for one env (T, 1) in Python floats: the operations of
-        ``__call__`` and ``RunningMeanStd.update_from_moments`` in the same order, so the
-        same floats (a test compares them bit for bit), without the ten numpy calls on
-        one-element arrays that each step costs there (benchmarks/one_env_paths.py)."""
-        gamma, eps, clip, train = self.gamma, self.eps, self.clip, self.training
-        G = float(self.returns[0])
-        mean, var, count = float(self.rms.mean), float(self.rms.var), self.rms.count
-        r_list = np.asarray(rewards, np.float64)[:, 0].tolist()
-        d_list = np.asarray(dones, bool)[:, 0].tolist()
-        v_list = [True] * len(r_list) if valid is None else np.asarray(valid, bool)[:, 0].tolist()
-        out = []
-        for r, done, v in zip(r_list, d_list, v_list, strict=True):
-            if train and v:
-                G = G * gamma + r
-                total = count + 1
-                delta = G - mean
-                # m2 = var * n + batch_var * 1 + delta^2 * (n * 1 / total), batch_var = 0
-                m2 = var * count + 0.0 + delta * delta * (count / total)
-                mean = mean + delta * (1 / total)
-                var = m2 / total
-                count = total
-            x = r / math.sqrt(var + eps)
-            if x > clip:  # np.minimum, then np.maximum (NaN passes through both)
-                x = clip
-            elif x < -clip:
-                x = -clip
-            out.append(x)
-            if done:
-                G = 0.0
-        self.returns[0] = G
-        self.rms.mean, self.rms.var = np.asarray(mean, np.float64), np.asarray(var, np.float64)
-        self.rms.count = float(count)
-        return np.asarray(out, np.float64).reshape(-1, 1)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The return statistics and each env's running return G, (N,)."""

@@ -14,6 +14,39 @@ once and is recorded; :func:`summary` is what a run writes to ``summary.json``.
 
 Workers inherit the switch through the environment variable: a sweep started inside
 ``reference_paths()`` sets it for its subprocesses too.
+
+The fast paths, where each asks (and when), its reference, the test that compares the two
+(in tests/), and whether they agree bit for bit ("bit") or to rounding ("close", the
+tolerance in the test). tests/test_reference_switch.py checks that each one gives way
+under the switch and that short learning runs agree both ways; benchmarks/fast_paths.py
+times what each wins end to end: one that wins under 10% on the runs it exists for goes.
+
+====================== ====================== ======================== ==================== =====
+fast path              asks (when)            its reference            its test             same
+====================== ====================== ======================== ==================== =====
+PPO update by hand     ``algos/ppo.py``       the autograd loop of     test_ppo_fast.py     close
+                       (per update)           ``PPO.learn``
+lean Hopper-v5 and     ``envs.make_env``      Gymnasium's own env      test_lean_envs.py    bit
+Walker2d-v5 step       (construction)         class
+Pendulum vector env    ``envs.make_env``      ``SerialVectorEnv`` of   test_pendulum_vec.py close
+                       (construction)         ``gym.make`` envs
+sweep kernel (threads, ``SweepOperator.       ``matvec_reference``:    test_mdp_model.py,   close
+column blocks, scipy   matvec`` (per call)    init + P @ x, one        test_mdp_core.py
+private kernels)                              scipy product
+one-episode collector  ``Collector.episodes`` ``_batched_episodes``    test_on_policy_path  bit
+                       (per call)
+one-env step collector ``Collector.steps``    ``_batched_steps``       test_on_policy_path  bit
+                       (per call)
+one-row running        ``RunningMeanStd.      the batch's mean and     test_reference_      bit
+statistics             update`` (per call)    variance                 switch.py
+numpy actor            ``nn.make_actor``      ``TorchActor``           test_on_policy_path, close
+                       (construction)                                  test_nn.py
+====================== ====================== ======================== ==================== =====
+
+Not switched, on purpose: Gymnasium's own ``CartPoleVectorEnv`` (Gymnasium's, not ours,
+and no twin of the serial loop: it draws every reset from one RNG); the thread count of
+``threads.py`` (the same floats by construction, a test checks it); the PPO update's private
+fused Adam, whose absence is :func:`fell_back`'s case, not the switch's.
 """
 
 from __future__ import annotations
