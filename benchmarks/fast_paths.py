@@ -169,6 +169,26 @@ def _off(path: str, fn: Callable[[], object]) -> tuple[float, float]:
         return _timed(fn)
 
 
+def micro(repeats: int) -> None:
+    """The most a per-step path can win: its two sides' cost per call (thread CPU time,
+    medians), times the calls of the Hopper run (one a step), over that run's CPU time."""
+    x = np.random.default_rng(0).normal(size=(1, 17))  # one Hopper observation
+    times: dict[str, list[float]] = {"fast": [], "reference": []}
+    for _ in range(repeats):
+        for side in ("fast", "reference"):
+            rms = normalization.RunningMeanStd(17)
+            off = OFF["one-row running stats"] if side == "reference" else contextlib.nullcontext
+            with off():
+                start = time.thread_time()
+                for _ in range(2048):
+                    rms.update(x)
+                times[side].append((time.thread_time() - start) / 2048 * 1e6)
+    fast, ref = (statistics.median(times[k]) for k in ("fast", "reference"))
+    print(f"\none-row running stats, us a call: fast {fast:.1f}, reference {ref:.1f}; "
+          f"{HOPPER_BUDGET['total_timesteps']} calls in the hopper run: "
+          f"{(ref - fast) * HOPPER_BUDGET['total_timesteps'] / 1e6:.3f} s at most")
+
+
 def machine() -> str:
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
@@ -188,6 +208,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--skip", nargs="*", default=[], choices=sorted({*OFF, FAST_UPDATE}),
                     help="paths not to time")
     ap.add_argument("--mdp-states", type=int, default=MDP_STATES)
+    ap.add_argument("--micro", action="store_true", help="also the per-call costs")
     args = ap.parse_args(argv)
     RUNS["mdp"] = (lambda: solve(args.mdp_states), RUNS["mdp"][1])
     rng = random.Random(0)
@@ -200,6 +221,8 @@ def main(argv: list[str] | None = None) -> None:
         for run, variant, w, c, gw, gc in bench(name, args.repeats, set(args.skip), rng):
             off = variant if variant in ("all fast", AGAIN) else f"{variant} off"
             print(f"| {run} | {off} | {w:.2f} | {c:.2f} | {gw:.2f} | {gc:.2f} |", flush=True)
+    if args.micro:
+        micro(args.repeats)
 
 
 if __name__ == "__main__":
