@@ -15,8 +15,8 @@ time is the figure to read (the wall time also counts the other processes' turns
 Runs (a fixed small budget each; the first update's warm-up is included in every variant):
 
 * ``hopper``: PPO Hopper-v5, its built-in preset (one env, 2048 steps an update, normalized
-  observations and rewards), 4 updates: the lean env, the one-env collector, the one-row
-  running statistics, the numpy actor; and the fast PPO update
+  observations and rewards), 4 updates: the lean env, the one-env collector, the numpy
+  actor; and the fast PPO update
   (the ``fast_update`` setting: measured, not switched here).
 * ``pendulum``: PPO Pendulum-v1, its built-in preset (4 envs), 6 updates: the Pendulum
   vector env, the numpy actor.
@@ -53,17 +53,10 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from rlfoundations import envs, nn, normalization, rollout
+from rlfoundations import envs, nn, rollout
 from rlfoundations.mdp import TabularMDP, value_iteration
 from rlfoundations.mdp.kernel import SweepOperator
 from rlfoundations.trainer import Trainer, settings_for
-
-
-def _rms_update_reference(self, x):
-    """RunningMeanStd.update without its one-row shortcut (the batch moments always)."""
-    x = np.asarray(x, dtype=np.float64)
-    self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
-
 
 OFF: dict[str, Callable[[], contextlib.AbstractContextManager]] = {
     "lean env": lambda: mock.patch("rlfoundations.envs.lean.lean_spec", lambda spec: None),
@@ -72,8 +65,6 @@ OFF: dict[str, Callable[[], contextlib.AbstractContextManager]] = {
         rollout.Collector, "_one_env_steps", rollout.Collector._batched_steps),
     "one-episode collector": lambda: mock.patch.object(
         rollout.Collector, "_one_episode", rollout.Collector._batched_episodes),
-    "one-row running stats": lambda: mock.patch.object(
-        normalization.RunningMeanStd, "update", _rms_update_reference),
     "numpy actor": lambda: mock.patch.object(nn, "NumpyActor", nn.TorchActor),
     "sweep kernel": lambda: mock.patch.object(SweepOperator, "matvec",
                                               SweepOperator.matvec_reference),
@@ -115,8 +106,7 @@ MDP_STATES = 1_000_000
 HOPPER_BUDGET = {"total_timesteps": 4 * 2048}
 RUNS: dict[str, tuple[Callable[[], Callable[[], object]], list[str]]] = {
     "hopper": (lambda: train("ppo", "Hopper-v5", HOPPER_BUDGET),
-               ["lean env", "one-env collector", "one-row running stats", "numpy actor",
-                FAST_UPDATE]),
+               ["lean env", "one-env collector", "numpy actor", FAST_UPDATE]),
     "pendulum": (lambda: train("ppo", "Pendulum-v1", {"total_timesteps": 6 * 4 * 256}),
                  ["Pendulum vector env", "numpy actor"]),
     "a2c-pendulum": (lambda: train("a2c", "Pendulum-v1", {"total_timesteps": 8 * 16 * 64}),
@@ -169,26 +159,6 @@ def _off(path: str, fn: Callable[[], object]) -> tuple[float, float]:
         return _timed(fn)
 
 
-def micro(repeats: int) -> None:
-    """The most a per-step path can win: its two sides' cost per call (thread CPU time,
-    medians), times the calls of the Hopper run (one a step), over that run's CPU time."""
-    x = np.random.default_rng(0).normal(size=(1, 17))  # one Hopper observation
-    times: dict[str, list[float]] = {"fast": [], "reference": []}
-    for _ in range(repeats):
-        for side in ("fast", "reference"):
-            rms = normalization.RunningMeanStd(17)
-            off = OFF["one-row running stats"] if side == "reference" else contextlib.nullcontext
-            with off():
-                start = time.thread_time()
-                for _ in range(2048):
-                    rms.update(x)
-                times[side].append((time.thread_time() - start) / 2048 * 1e6)
-    fast, ref = (statistics.median(times[k]) for k in ("fast", "reference"))
-    print(f"\none-row running stats, us a call: fast {fast:.1f}, reference {ref:.1f}; "
-          f"{HOPPER_BUDGET['total_timesteps']} calls in the hopper run: "
-          f"{(ref - fast) * HOPPER_BUDGET['total_timesteps'] / 1e6:.3f} s at most")
-
-
 def machine() -> str:
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
@@ -208,7 +178,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--skip", nargs="*", default=[], choices=sorted({*OFF, FAST_UPDATE}),
                     help="paths not to time")
     ap.add_argument("--mdp-states", type=int, default=MDP_STATES)
-    ap.add_argument("--micro", action="store_true", help="also the per-call costs")
     args = ap.parse_args(argv)
     RUNS["mdp"] = (lambda: solve(args.mdp_states), RUNS["mdp"][1])
     rng = random.Random(0)
@@ -221,8 +190,6 @@ def main(argv: list[str] | None = None) -> None:
         for run, variant, w, c, gw, gc in bench(name, args.repeats, set(args.skip), rng):
             off = variant if variant in ("all fast", AGAIN) else f"{variant} off"
             print(f"| {run} | {off} | {w:.2f} | {c:.2f} | {gw:.2f} | {gc:.2f} |", flush=True)
-    if args.micro:
-        micro(args.repeats)
 
 
 if __name__ == "__main__":

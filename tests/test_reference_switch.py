@@ -4,8 +4,8 @@ same results both ways on the same seeds.
 
 What "the same" means, per twin (the table in ``rlfoundations.reference``):
 
-* bit for bit, where the fast path promises it: the lean MuJoCo step, the one-env
-  collectors, the one-row running statistics. The runs of ``EXACT`` force the reference
+* bit for bit, where the fast path promises it: the lean MuJoCo step and the one-env
+  collectors. The runs of ``EXACT`` force the reference
   paths with the twins that do not promise it held on their fast side, and compare hashes
   of every parameter and every logged metric.
 * to a stated tolerance, where it does not: the numpy actor (float32 matrix products summed
@@ -25,7 +25,7 @@ import pytest
 import scipy.sparse as sp
 import torch
 
-from rlfoundations import envs, nn, normalization, reference, rollout
+from rlfoundations import envs, nn, reference, rollout
 from rlfoundations.envs.pendulum import PendulumVectorEnv
 from rlfoundations.envs.serial import SerialVectorEnv
 from rlfoundations.mdp import TabularMDP, policy_evaluation, value_iteration
@@ -100,28 +100,6 @@ def test_one_env_collectors_give_way_to_the_batched_ones(monkeypatch, fast, call
     assert got.episode_returns == expected.episode_returns
 
 
-def test_one_row_running_stats_give_way_to_the_batch_moments(monkeypatch):
-    rows = np.random.default_rng(1).normal(size=(50, 1, 3))
-    fast = normalization.RunningMeanStd(3)
-    for x in rows:
-        fast.update(x)
-    seen = []
-    moments = normalization.RunningMeanStd.update_from_moments
-
-    def spy(self, mean, var, count):
-        seen.append(type(var))
-        moments(self, mean, var, count)
-
-    monkeypatch.setattr(normalization.RunningMeanStd, "update_from_moments", spy)
-    ref = normalization.RunningMeanStd(3)
-    with reference_paths():
-        for x in rows:
-            ref.update(x)
-    assert set(seen) == {np.ndarray}  # x.var(axis=0), not the shortcut's 0.0
-    np.testing.assert_array_equal(ref.mean, fast.mean)
-    np.testing.assert_array_equal(ref.var, fast.var)
-
-
 def test_numpy_actor_gives_way_to_the_torch_actor():
     policy = CategoricalPolicy(4, 2)
     assert type(make_actor(policy, np.random.default_rng(0))) is NumpyActor
@@ -180,7 +158,7 @@ EXACT = [  # (algo, env, settings, the twins held fast: they do not promise bit 
 def test_learning_runs_agree_bit_for_bit_on_the_exact_twins(monkeypatch, algo, env, settings,
                                                            held):
     """Every parameter and logged metric equal: the reference paths that promise the same
-    floats (lean env, collectors, running stats) give them."""
+    floats (the lean env, the one-env collectors) give them."""
     if env == "Hopper-v5":
         pytest.importorskip("mujoco")
     fast = _run(algo, env, **settings)

@@ -19,8 +19,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from rlfoundations.reference import forced
-
 __all__ = ["ObservationNormalizer", "RewardScaler", "RunningMeanStd"]
 
 
@@ -61,12 +59,7 @@ class RunningMeanStd:
         x = np.asarray(x, dtype=np.float64)
         if x.shape[1:] != self.shape or x.shape[0] == 0:
             raise ValueError(f"expected a batch of shape (n >= 1, *{self.shape}), got {x.shape}")
-        if x.shape[0] == 1 and not forced():  # one env's step: its mean is the row, its
-            # variance 0 exactly (the collector calls this every step; np.mean + np.var cost
-            # more than the merge). The same floats as the reference below.
-            self.update_from_moments(x[0], 0.0, 1)
-        else:
-            self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
+        self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
 
     def update_from_moments(self, batch_mean: np.ndarray, batch_var: np.ndarray | float,
                             batch_count: float) -> None:

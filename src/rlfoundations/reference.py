@@ -37,8 +37,6 @@ one-episode collector  ``Collector.episodes`` ``_batched_episodes``    test_on_p
                        (per call)
 one-env step collector ``Collector.steps``    ``_batched_steps``       test_on_policy_path  bit
                        (per call)
-one-row running        ``RunningMeanStd.      the batch's mean and     test_reference_      bit
-statistics             update`` (per call)    variance                 switch.py
 numpy actor            ``nn.make_actor``      ``TorchActor``           test_on_policy_path, close
                        (construction)                                  test_nn.py
 ====================== ====================== ======================== ==================== =====
