@@ -36,6 +36,13 @@ from rlfoundations.reference import reference_paths
 from rlfoundations.trainer import Trainer, settings_for
 
 
+@pytest.fixture(autouse=True)
+def _fast_outside_the_blocks(monkeypatch):
+    """The fast paths outside ``reference_paths()`` blocks, even if the suite itself runs
+    with RLF_REFERENCE=1."""
+    monkeypatch.setenv(reference.ENV_VAR, "0")
+
+
 def _refuse(*args, **kwargs):
     raise AssertionError("a fast path ran under reference_paths()")
 
