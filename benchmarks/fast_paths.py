@@ -30,7 +30,8 @@ Runs (a fixed small budget each; the first update's warm-up is included in every
 * ``mdp``: value iteration on a random sparse MDP (``--mdp-states`` S, default 1,000,000;
   A = 5, 20 successors per (s, a), gamma 0.95, tol 1e-6; a fresh model each time, so the
   kernel's build is counted): the sweep kernel against its reference, the plain scipy
-  product.
+  product. ``mdp-long``: the same model, 100 sweeps exactly (``iterations=100``), the long
+  solve for which the kernel builds its column blocks.
 
 A path is switched off by pointing its choice at its reference (``off`` below), the same
 choice that ``RLF_REFERENCE=1`` makes for all of them at once.
@@ -91,11 +92,13 @@ def _random_mdp(S: int, A: int = 5, K: int = 20, gamma: float = 0.95) -> Tabular
     return TabularMDP(P, rng.random((S, A)), gamma)
 
 
-def solve(S: int) -> Callable[[], object]:
+def solve(S: int, sweeps: int | None = None) -> Callable[[], object]:
     mdp = _random_mdp(S)
 
-    def run():
-        return value_iteration(mdp.with_gamma(mdp.gamma), tol=1e-6)  # a fresh kernel each
+    def run():  # with_gamma: a fresh model, so a fresh kernel each time
+        if sweeps is None:
+            return value_iteration(mdp.with_gamma(mdp.gamma), tol=1e-6)
+        return value_iteration(mdp.with_gamma(mdp.gamma), iterations=sweeps)
     return run
 
 
@@ -103,6 +106,7 @@ FAST_UPDATE = "PPO fast update (setting)"
 AGAIN = "all fast, again"
 """The same run under another name: its ratio is the noise floor of the table."""
 MDP_STATES = 1_000_000
+LONG_SWEEPS = 100
 HOPPER_BUDGET = {"total_timesteps": 4 * 2048}
 RUNS: dict[str, tuple[Callable[[], Callable[[], object]], list[str]]] = {
     "hopper": (lambda: train("ppo", "Hopper-v5", HOPPER_BUDGET),
@@ -118,6 +122,7 @@ RUNS: dict[str, tuple[Callable[[], Callable[[], object]], list[str]]] = {
     "ppo-cartpole": (lambda: train("ppo", "CartPole-v1", {"total_timesteps": 4 * 8 * 128}),
                      ["numpy actor"]),
     "mdp": (lambda: solve(MDP_STATES), ["sweep kernel"]),
+    "mdp-long": (lambda: solve(MDP_STATES, LONG_SWEEPS), ["sweep kernel"]),
 }
 
 
@@ -180,6 +185,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--mdp-states", type=int, default=MDP_STATES)
     args = ap.parse_args(argv)
     RUNS["mdp"] = (lambda: solve(args.mdp_states), RUNS["mdp"][1])
+    RUNS["mdp-long"] = (lambda: solve(args.mdp_states, LONG_SWEEPS), RUNS["mdp-long"][1])
     rng = random.Random(0)
     print(f"machine: {machine()}")
     print(f"date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; "
