@@ -289,8 +289,8 @@ class Actor:
         a = out if deterministic else out + np.exp(self.log_std) * self._noise(out.shape)
         if self.low is None or self.high is None:
             return a, a
-        # np.clip(a, low, high) without its Python wrapper (about 1 us of a MuJoCo step's
-        # overhead here): the same floats, NaN included.
+        # np.clip(a, low, high) without its Python wrapper (a fixed cost on every step):
+        # the same floats, NaN included.
         return a, np.minimum(np.maximum(a, self.low), self.high)
 
 

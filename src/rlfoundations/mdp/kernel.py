@@ -1,7 +1,7 @@
 """The fast sweep kernel behind every Bellman backup: y = P @ x (+ init) for a CSR P.
 
 ``P @ V`` with P in CSR (S*A, S) is bound by the random gather of V(s') once V no longer
-fits in a core's L2 cache (about 2 GB/s with plain scipy on a random MDP of 1M states).
+fits in a core's L2 cache (benchmarks/mdp_solvers.py measures it in GB/s).
 :class:`SweepOperator` splits the rows over threads (scipy's CSR kernel releases the GIL, so
 the threads run in parallel) and, for a large S on a long solve, splits P into column
 blocks whose slice of V fits in L2 (stored as one CSR matrix with rows (block, s*A+a) and
@@ -41,7 +41,7 @@ except ImportError:  # pragma: no cover - scipy internals moved
     _csr_matvec = _coo_tocsr = None
 
 L2_BYTES = 1 << 20  # target bytes of V per column block (half of a 2 MiB L2)
-PARALLEL_NNZ = 1_000_000  # below this, one thread (2 threads: 1.7-2.7x slower at 0.2M-0.5M nnz)
+PARALLEL_NNZ = 1_000_000  # below this, one thread (two cost more than they win there)
 _POOL: tuple[ThreadPoolExecutor, int] | None = None  # the pool and its size
 
 
