@@ -1,4 +1,4 @@
-"""Running normalization of observations and rewards (issue 8: the RL Zoo's ``normalize: true``).
+"""Running normalization of observations and rewards (the RL Zoo's ``normalize: true``).
 
 numpy only (no torch): the statistics live beside the envs, and a checkpoint stores them as a
 dict of numpy arrays (``state_dict``), which safetensors writes as it is.
@@ -15,7 +15,6 @@ count of 1e-4 with mean 0 and variance 1), so a run with ``normalize_obs`` and
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -60,11 +59,7 @@ class RunningMeanStd:
         x = np.asarray(x, dtype=np.float64)
         if x.shape[1:] != self.shape or x.shape[0] == 0:
             raise ValueError(f"expected a batch of shape (n >= 1, *{self.shape}), got {x.shape}")
-        if x.shape[0] == 1:  # one env's step: its mean is the row, its variance 0 (the
-            # collector calls this every step; np.mean + np.var cost more than the merge)
-            self.update_from_moments(x[0], 0.0, 1)
-        else:
-            self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
+        self.update_from_moments(x.mean(axis=0), x.var(axis=0), x.shape[0])
 
     def update_from_moments(self, batch_mean: np.ndarray, batch_var: np.ndarray | float,
                             batch_count: float) -> None:
@@ -230,52 +225,13 @@ class RewardScaler(_Switch):
 
     def scale_rollout(self, rewards: np.ndarray, dones: np.ndarray,
                       valid: np.ndarray | None = None) -> np.ndarray:
-        """The same, step by step over a rollout (T, N) -> (T, N): identical to calling the
-        scaler at every step as the envs produced them (a loop over T, never over envs)."""
+        """The same, step by step over a rollout (T, N) -> (T, N): the scaler called at every
+        step as the envs produced them (a loop over T, never over envs)."""
         rewards = np.asarray(rewards)
-        if self.num_envs == 1 and rewards.ndim == 2 and rewards.shape[1] == 1:
-            return self._scale_one_env(rewards, dones, valid)
         out = np.empty(rewards.shape, np.float64)
         for t in range(rewards.shape[0]):
             out[t] = self(rewards[t], dones[t], None if valid is None else valid[t])
         return out
-
-    def _scale_one_env(self, rewards: np.ndarray, dones: np.ndarray,
-                       valid: np.ndarray | None) -> np.ndarray:
-        """``scale_rollout`` for one env (T, 1) in Python floats: the operations of
-        ``__call__`` and ``RunningMeanStd.update_from_moments`` in the same order, so the
-        same floats (a test compares them bit for bit), without the ten numpy calls on
-        one-element arrays that each step costs there (benchmarks/one_env_paths.py: 18 us a
-        step here, against 0.5)."""
-        gamma, eps, clip, train = self.gamma, self.eps, self.clip, self.training
-        G = float(self.returns[0])
-        mean, var, count = float(self.rms.mean), float(self.rms.var), self.rms.count
-        r_list = np.asarray(rewards, np.float64)[:, 0].tolist()
-        d_list = np.asarray(dones, bool)[:, 0].tolist()
-        v_list = [True] * len(r_list) if valid is None else np.asarray(valid, bool)[:, 0].tolist()
-        out = []
-        for r, done, v in zip(r_list, d_list, v_list, strict=True):
-            if train and v:
-                G = G * gamma + r
-                total = count + 1
-                delta = G - mean
-                # m2 = var * n + batch_var * 1 + delta^2 * (n * 1 / total), batch_var = 0
-                m2 = var * count + 0.0 + delta * delta * (count / total)
-                mean = mean + delta * (1 / total)
-                var = m2 / total
-                count = total
-            x = r / math.sqrt(var + eps)
-            if x > clip:  # np.minimum, then np.maximum (NaN passes through both)
-                x = clip
-            elif x < -clip:
-                x = -clip
-            out.append(x)
-            if done:
-                G = 0.0
-        self.returns[0] = G
-        self.rms.mean, self.rms.var = np.asarray(mean, np.float64), np.asarray(var, np.float64)
-        self.rms.count = float(count)
-        return np.asarray(out, np.float64).reshape(-1, 1)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The return statistics and each env's running return G, (N,)."""
