@@ -121,6 +121,9 @@ class RunRecord:
     returns: list[float]
     progress_rows: int
     torch_rng: torch.Tensor
+    settings: dict[str, Any] | None = None
+    """The settings the run was written with (None in checkpoints from before they were
+    kept): a resume refuses a config.json that changes one of them."""
 
 
 def save_run(path: str | Path, record: RunRecord, agent: Algorithm, collector: Collector,
@@ -135,7 +138,7 @@ def save_run(path: str | Path, record: RunRecord, agent: Algorithm, collector: C
     state = {"agent": agent_state, "run": record.run, "progress_rows": record.progress_rows,
              "envs": rng_states(collector.envs), "collector_seed": collector.seed,
              "eval_envs": rng_states(eval_collector.envs),
-             "eval_seed": eval_collector.seed}
+             "eval_seed": eval_collector.seed, "settings": record.settings}
     save(path, tensors, clean_json(state))
 
 
@@ -148,16 +151,69 @@ def load_run(path: str | Path, agent: Algorithm, collector: Collector,
 
     path = Path(path)
     tensors, state = load(path)
+    check_finite(path, tensors)
     try:
-        if len(state["envs"]) != len(rng_states(collector.envs)):
-            raise ValueError(f"it was written for {len(state['envs'])} envs")
-        agent.load_checkpoint(tensors, state["agent"])
-    except (RuntimeError, KeyError, ValueError) as exc:
-        raise ValueError(f"{path} does not match the settings in config.json "
-                         f"({str(exc).splitlines()[0]})") from None
-    set_rng_states(collector.envs, state["envs"])
-    collector.seed = state["collector_seed"]
-    set_rng_states(eval_collector.envs, state["eval_envs"])
-    eval_collector.seed = state["eval_seed"]
-    return RunRecord(run=state["run"], returns=tensors["returns"].tolist(),
-                     progress_rows=state["progress_rows"], torch_rng=tensors["rng.torch"])
+        try:
+            if len(state["envs"]) != len(rng_states(collector.envs)):
+                raise ValueError(f"it was written for {len(state['envs'])} envs")
+            agent.load_checkpoint(tensors, state["agent"])
+        except (RuntimeError, KeyError, ValueError) as exc:
+            raise ValueError(f"{path} does not match the settings in config.json "
+                             f"({str(exc).splitlines()[0]})") from None
+        set_rng_states(collector.envs, state["envs"])
+        collector.seed = state["collector_seed"]
+        set_rng_states(eval_collector.envs, state["eval_envs"])
+        eval_collector.seed = state["eval_seed"]
+        record = RunRecord(run=state["run"], returns=tensors["returns"].tolist(),
+                           progress_rows=state["progress_rows"],
+                           torch_rng=tensors["rng.torch"], settings=state.get("settings"))
+    except (TypeError, AttributeError) as exc:
+        raise ValueError(f"{path}: its state is not what a checkpoint holds ({exc})") from None
+    return record
+
+
+def check_finite(path: str | Path, tensors: Mapping[str, torch.Tensor]) -> None:
+    """Refuse a checkpoint whose floating-point tensors hold NaN or inf (a diverged or
+    damaged run): one line naming the file and the first such tensor."""
+    for key, value in tensors.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{path}: {key} holds non-finite values (NaN or inf): a diverged "
+                             "or damaged checkpoint is not resumed (nothing in the run "
+                             "directory was changed)")
+
+
+def check_counters(path: str | Path, run: Mapping[str, Any], progress_rows: Any,
+                   rows: list[dict], agent_counts: tuple[int, int],
+                   returns: list[float]) -> None:
+    """Refuse a checkpoint whose counters disagree with each other or with progress.csv:
+    the trainer's env steps against the algorithm's, the episodes against the returns and
+    the episode rows, the updates against the update rows, and the rows it covers against
+    the rows the file holds."""
+    env_steps, episodes = agent_counts
+    updates = run.get("updates")
+
+    def bad(what: str) -> ValueError:
+        return ValueError(f"{path}: {what}; the checkpoint and progress.csv do not agree, so "
+                          "the run cannot be resumed from it")
+
+    for name, value in (("env_steps", run.get("env_steps")), ("updates", updates),
+                        ("progress_rows", progress_rows)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise bad(f"{name} is {value!r}, not a count")
+    if run["env_steps"] != env_steps:
+        raise bad(f"the trainer counted {run['env_steps']} env steps, the algorithm "
+                  f"{env_steps}")
+    if progress_rows > len(rows):
+        raise bad(f"it covers {progress_rows} rows of progress.csv, which holds {len(rows)}")
+    covered = rows[:progress_rows]
+    kinds = [r.get("kind") for r in covered]
+    if not len(returns) == episodes == kinds.count("episode"):
+        raise bad(f"{len(returns)} episode returns, {episodes} episodes counted and "
+                  f"{kinds.count('episode')} episode rows")
+    if updates != kinds.count("update"):
+        raise bad(f"{updates} updates counted and {kinds.count('update')} update rows")
+    # a checkpoint is written after a batch is logged: its env steps are the last update's
+    last = [r.get("env_steps") for r in covered if r.get("kind") == "update"][-1:] or [0]
+    if env_steps != last[0]:
+        raise bad(f"it counts {env_steps} env steps, where its last update row is at "
+                  f"{last[0]}")

@@ -99,6 +99,13 @@ def default_run_dir(algo: str, settings: TrainSettings) -> Path:
     return fresh_dir(settings.runs_root, f"{algo}-{settings.env}-s{settings.seed}")
 
 
+# Settings that a resume may change: where the run lives and how it shows (the rest are
+# the run's, and its checkpoint fixes them).
+RESUME_MAY_CHANGE = frozenset({"run_dir", "runs_root", "save", "overwrite", "quiet",
+                               "preset"})
+# The keys of config.json besides the settings.
+CONFIG_EXTRAS = frozenset({"algo", "target", "versions"})
+
 RUN_FILES = ("config.json", "progress.csv", "summary.json", MODEL_FILE, CHECKPOINT_FILE,
              "learning_curve.png", "episode.gif")
 
@@ -245,6 +252,24 @@ class Trainer:
         """The model as saved: the networks and the observation normalizer."""
         return {**self.agent.modules(), "obs_norm": self.agent.obs_normalizer}
 
+    def _fixed_settings(self) -> dict:
+        """The settings a checkpoint fixes: all but where the run lives and how it shows."""
+        values = clean_json(dataclasses.asdict(self.settings) | {"target": self.target})
+        return {k: v for k, v in values.items() if k not in RESUME_MAY_CHANGE}
+
+    def _check_fixed_settings(self, where: Path, saved: dict | None) -> None:
+        """Refuse a config.json that changes a setting the checkpoint was written with (a
+        seed edited to 7 would continue seed 0's random state and report seed 7)."""
+        if saved is None:  # a checkpoint from before the settings were kept in it
+            return
+        now = self._fixed_settings()
+        for key in sorted(set(saved) | set(now)):
+            if saved.get(key) != now.get(key):
+                raise ValueError(
+                    f"{where.parent / 'config.json'}: setting {key!r} is {now.get(key)!r}, "
+                    f"but {where.name} was written with {saved.get(key)!r}; a resumed run "
+                    "keeps its settings (put it back, or start a new run)")
+
     def _checkpoint(self) -> None:
         """Write run_dir/checkpoint.safetensors: everything the run needs to continue (only
         ever at a batch boundary, where the counters, the log and the RNGs agree)."""
@@ -254,6 +279,7 @@ class Trainer:
             return
         self.log.flush()
         record = self.state.record(len(self.log.rows), torch.get_rng_state())
+        record.settings = self._fixed_settings()
         checkpoint.save_run(self.run_dir / CHECKPOINT_FILE, record, self.agent, self.collector,
                             self.evaluator.collector)
 
@@ -261,12 +287,20 @@ class Trainer:
         assert self.run_dir is not None
         record = checkpoint.load_run(self.run_dir / CHECKPOINT_FILE, self.agent,
                                      self.collector, self.evaluator.collector)
-        torch.set_rng_state(record.torch_rng)
-        self.state = RunState.from_record(record)
+        where = self.run_dir / CHECKPOINT_FILE
+        self._check_fixed_settings(where, record.settings)
         progress = self.run_dir / "progress.csv"
         if record.progress_rows and not progress.is_file():
             raise FileNotFoundError(f"{progress} not found: the checkpoint covers rows of it")
         rows = read_progress(self.run_dir) if record.progress_rows else []
+        checkpoint.check_counters(where, record.run, record.progress_rows, rows,
+                                  (self.agent.env_steps, self.agent.episodes), record.returns)
+        try:
+            torch.set_rng_state(record.torch_rng)
+            self.state = RunState.from_record(record)
+        except (TypeError, KeyError, RuntimeError) as exc:
+            raise ValueError(f"{where}: the trainer's state is not what a checkpoint holds "
+                             f"({str(exc).splitlines()[0]})") from None
         # the file may hold rows written after the checkpoint: they are done again
         self.log.rows = rows[:record.progress_rows]
         self._last_good = checkpoint.state_tensors(self._model())
@@ -612,10 +646,18 @@ def resume(run_dir: str | Path, quiet: bool = False) -> dict:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise NotADirectoryError(f"{run_dir} is not a run directory")
-    config = read_json(run_dir / "config.json")
+    where = run_dir / "config.json"
+    config = read_json(where)
+    if not isinstance(config, dict):
+        raise ValueError(f"{where}: expected a JSON object of settings, got a JSON "
+                         f"{type(config).__name__}")
     cls = settings_class(str(config.get("algo")))
     names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(config) - names - CONFIG_EXTRAS)
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r} for {cls.algo}; a run's "
+                         "config.json holds its settings, 'algo', 'target' and 'versions'")
     values = {k: v for k, v in config.items() if k in names}
     values |= {"run_dir": str(run_dir), "save": True, "quiet": quiet, "overwrite": False}
-    settings = validate(cls, values, where=str(run_dir / "config.json"))
+    settings = validate(cls, values, where=str(where))
     return Trainer(settings, resume=True).run()
