@@ -69,3 +69,12 @@ def _sigint_disposition_kept():
     if after is not before:
         signal.signal(signal.SIGINT, before)
         pytest.fail(f"the test left SIGINT's handler {after!r} (it was {before!r})")
+
+
+def pytest_configure(config):
+    """One torch thread in each test process: pytest-xdist runs a process per core, and
+    torch's default of a thread per core in each would oversubscribe them (the trainer sets
+    its own count while it runs; tests that call an update directly get this one)."""
+    import torch
+
+    torch.set_num_threads(1)
