@@ -252,3 +252,13 @@ def test_rlf_td_bad_input_is_one_line(argv, words, capsys):
     assert main(["td", "sarsa", "--episodes", "2", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("rlf: error: ") and words in err and "\n" not in err
+
+
+def test_the_cli_offers_every_algorithm():
+    from typing import get_args
+
+    from rlfoundations.cli.td import TDAlgo
+    from rlfoundations.td.control import CONTROL_ALGOS
+    from rlfoundations.td.prediction import PREDICTION_ALGOS
+
+    assert set(get_args(TDAlgo)) == set(CONTROL_ALGOS) | set(PREDICTION_ALGOS)

@@ -27,7 +27,7 @@ run's greedy policy at the start distribution, against V*'s (the regret that mat
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -38,8 +38,7 @@ from rlfoundations.td.schedules import Schedule
 
 ControlAlgo = Literal["sarsa", "q-learning", "expected-sarsa", "double-q", "n-step-sarsa",
                       "soft-q"]
-CONTROL_ALGOS: tuple[str, ...] = ("sarsa", "q-learning", "expected-sarsa", "double-q",
-                                  "n-step-sarsa", "soft-q")
+CONTROL_ALGOS: tuple[str, ...] = get_args(ControlAlgo)
 
 
 @dataclass

@@ -22,7 +22,7 @@ mean square over the non-terminal states, per run.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -31,7 +31,7 @@ from rlfoundations.mdp.solvers import policy_evaluation
 from rlfoundations.td.sampling import Sampler
 
 PredictionAlgo = Literal["mc", "td0", "n-step-td", "td-lambda"]
-PREDICTION_ALGOS: tuple[str, ...] = ("mc", "td0", "n-step-td", "td-lambda")
+PREDICTION_ALGOS: tuple[str, ...] = get_args(PredictionAlgo)
 
 
 @dataclass
