@@ -12,15 +12,15 @@ export NO_MKDOCS_2_WARNING := 1
 
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --no-compile $(TORCH)
+	$(PY) -m pip install -q $(TORCH)
 	touch $@
 
 $(VENV)/.installed: $(VENV)/.base pyproject.toml
-	$(PY) -m pip install -q --no-compile -e .
+	$(PY) -m pip install -q -e .
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.base pyproject.toml
-	$(PY) -m pip install -q --no-compile -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev]'
 	touch $@ $(VENV)/.installed
 
 $(VENV)/.installed-bench: $(VENV)/.installed-dev
