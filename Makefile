@@ -10,21 +10,32 @@ export NO_MKDOCS_2_WARNING := 1
 
 .PHONY: demo test test-slow lint typecheck docs notebooks bench bench-rl bench-mujoco clean
 
+# pip byte-compiles every file it installs on one core (ray, torch, ... about 50 s of a
+# fresh install here); it installs them without, and compileall then compiles them on all
+# cores (a few third-party files that are not Python 3 fail to compile, as under pip).
+# Compiled they must be: with PYTHONDONTWRITEBYTECODE set, as on these machines, every
+# process would otherwise compile torch again on import.
+PIP     := $(PY) -m pip install -q --no-compile
+COMPILE := $(PY) -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1 || true
+
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q $(TORCH)
+	$(PIP) $(TORCH)
 	touch $@
 
 $(VENV)/.installed: $(VENV)/.base pyproject.toml
-	$(PY) -m pip install -q -e .
+	$(PIP) -e .
+	$(COMPILE)
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.base pyproject.toml
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PIP) -e '.[dev]'
+	$(COMPILE)
 	touch $@ $(VENV)/.installed
 
 $(VENV)/.installed-bench: $(VENV)/.installed-dev
-	$(PY) -m pip install -q -e '.[dev,bench]'
+	$(PIP) -e '.[dev,bench]'
+	$(COMPILE)
 	touch $@
 
 demo: $(VENV)/.installed
