@@ -49,8 +49,14 @@ typecheck: $(VENV)/.installed-dev
 
 # pytest executes the notebooks (tests/test_notebooks.py); the strict site build then
 # renders the executed copies they left in build/notebooks/.
-test: lint typecheck
-	$(PY) -m pytest -q -n 2
+# mypy runs beside pytest: the suite leaves part of a core idle while its worker processes
+# start (about 30% of its time here), so the type check costs little wall time there.
+test: lint
+	@mkdir -p build
+	$(VENV)/bin/mypy > build/mypy.log 2>&1 & types=$$!; \
+	$(PY) -m pytest -q -n 2; tests=$$?; \
+	wait $$types; typed=$$?; echo "mypy:"; cat build/mypy.log; \
+	[ $$tests -eq 0 ] && [ $$typed -eq 0 ]
 	$(VENV)/bin/mkdocs build --strict -q
 
 # The documentation site, into site/ (executes the notebooks whose copy is stale).
