@@ -331,7 +331,9 @@ def test_env_that_raises_keeps_what_was_done(tmp_path):
     from rlfoundations.runs import read_json
 
     assert read_json(tmp_path / "r" / "summary.json")["error"].startswith("RuntimeError")
-    load_policy(tmp_path / "r")  # the model of what was learned, and a checkpoint to resume
+    # the model of what was learned (its env's module allowed: a run of our own), and a
+    # checkpoint to resume
+    load_policy(tmp_path / "r", allow_import=["tests.faulty_envs"])
     assert (tmp_path / "r" / "checkpoint.safetensors").is_file()
 
 

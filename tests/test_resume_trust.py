@@ -112,3 +112,47 @@ def test_a_malformed_config_is_one_line_naming_it(finished, tmp_path, capsys, co
     (run / "config.json").write_bytes(content)
     err = refused(run, words, capsys)
     assert str(run / "config.json") in err
+
+
+# ------------------------------------------------------------ env ids that import modules
+@pytest.fixture
+def no_allowed_imports(monkeypatch):
+    from rlfoundations.envs import ALLOW_IMPORT_VAR
+
+    monkeypatch.delenv(ALLOW_IMPORT_VAR, raising=False)
+
+
+@pytest.mark.parametrize("command", [["eval"], ["train", "--resume"]])
+def test_a_received_run_imports_no_module_unless_allowed(finished, tmp_path, capsys, command,
+                                                         no_allowed_imports):
+    """``"env": "this:CartPole-v1"`` in a received config.json would import ``this`` (and
+    print the Zen of Python): refused, one line, unless --allow-import names the module."""
+    import sys
+
+    run = copy_run(finished, tmp_path / "received")
+    config = json.loads((run / "config.json").read_text())
+    config["env"] = "this:CartPole-v1"
+    (run / "config.json").write_text(json.dumps(config))
+    sys.modules.pop("this", None)
+    err = refused(run, "would import the module 'this'", capsys) if command[0] == "train" \
+        else None
+    if command[0] == "eval":
+        assert main(["eval", str(run), "--episodes", "1"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "would import the module 'this'" in err and "\n" not in err
+    assert "--allow-import this" in err and "this" not in sys.modules
+    assert main([*command, str(run), "--allow-import", "this", *(
+        ["--episodes", "1"] if command[0] == "eval" else [])]) in (0, 2)
+    assert "this" in sys.modules  # imported once the user said so
+
+
+def test_a_sweep_resumes_its_own_module_env(tmp_path, no_allowed_imports):
+    """A sweep's env id comes from its own command line: its resumed jobs may import it."""
+    from rlfoundations.experiments.sweep import Job, _run_job
+
+    job = Job("reinforce", {"env": "tests.faulty_envs:Raising-v0", "episodes": 2,
+                            "eval_every": 0, "eval_episodes": 1}, "x", 0, str(tmp_path / "j"))
+    first = _run_job(job)
+    assert (tmp_path / "j" / CHECKPOINT_FILE).is_file(), first
+    again = _run_job(job)
+    assert "would import" not in str(again.get("error", "")), again

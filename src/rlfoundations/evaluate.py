@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from rlfoundations.envs import make_env, needs_mujoco, prepare_rendering
+from rlfoundations.envs import allow_import as allow
+from rlfoundations.envs import check_trusted_env_id, make_env, needs_mujoco, prepare_rendering
 from rlfoundations.nn import Policy, make_actor
 from rlfoundations.rollout import Collector
 from rlfoundations.runs import atomic_write
@@ -203,8 +205,11 @@ def _resized(video: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
                      for f in video])
 
 
-def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
-    """The trained policy of a run directory and its config (nothing is unpickled)."""
+def load_policy(run_dir: str | Path, allow_import: Sequence[str] = ()) -> tuple[Policy, dict]:
+    """The trained policy of a run directory and its config (nothing is unpickled).
+
+    An env id of the form ``module:Env-v0`` in its config.json imports ``module`` only if
+    ``allow_import`` names it (a received run directory chooses no import)."""
     import torch
 
     from rlfoundations.nn import policy_for
@@ -214,8 +219,12 @@ def load_policy(run_dir: str | Path) -> tuple[Policy, dict]:
     if not run_dir.is_dir():
         raise NotADirectoryError(f"{run_dir} is not a run directory")
     config = read_json(run_dir / "config.json")
+    if not isinstance(config, dict):
+        raise ValueError(f"{run_dir / 'config.json'}: expected a JSON object of settings")
     if "env" not in config:
         raise ValueError(f"{run_dir / 'config.json'}: missing field 'env'")
+    allow(list(allow_import))
+    check_trusted_env_id(config["env"], run_dir / "config.json")
     envs = make_env(config["env"], 1)
     policy = policy_for(config, envs.single_observation_space, envs.single_action_space)
     envs.close()

@@ -33,7 +33,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,7 +45,8 @@ from rlfoundations import checkpoint, reference
 from rlfoundations._version import __version__
 from rlfoundations.algos import ALGORITHMS, Algorithm
 from rlfoundations.checkpoint import CHECKPOINT_FILE, RunRecord, Stateful
-from rlfoundations.envs import check_env_id, make_env
+from rlfoundations.envs import allow_import as allow_env_imports
+from rlfoundations.envs import check_env_id, check_trusted_env_id, make_env
 from rlfoundations.evaluate import Evaluator
 from rlfoundations.rollout import Batch, Collector
 from rlfoundations.runs import (
@@ -638,11 +639,12 @@ def train(algo: str | TrainSettings = "reinforce", **overrides) -> dict:
     return Trainer(settings_for(algo, **overrides)).run()
 
 
-def resume(run_dir: str | Path, quiet: bool = False) -> dict:
+def resume(run_dir: str | Path, quiet: bool = False, allow_import: Sequence[str] = ()) -> dict:
     """Continue the run in ``run_dir`` from its checkpoint to its own budget; the summary.
 
     The settings are the run's config.json. The run directory ends as an uninterrupted run
-    would leave it (rlfoundations.checkpoint says when that is exact)."""
+    would leave it (rlfoundations.checkpoint says when that is exact). An env id of the form
+    ``module:Env-v0`` in config.json imports ``module`` only if ``allow_import`` names it."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise NotADirectoryError(f"{run_dir} is not a run directory")
@@ -657,6 +659,8 @@ def resume(run_dir: str | Path, quiet: bool = False) -> dict:
     if unknown:
         raise ValueError(f"{where}: unknown key {unknown[0]!r} for {cls.algo}; a run's "
                          "config.json holds its settings, 'algo', 'target' and 'versions'")
+    allow_env_imports(list(allow_import))
+    check_trusted_env_id(config.get("env", ""), where)
     values = {k: v for k, v in config.items() if k in names}
     values |= {"run_dir": str(run_dir), "save": True, "quiet": quiet, "overwrite": False}
     settings = validate(cls, values, where=str(where))

@@ -31,12 +31,16 @@ class EvalSettings:
     """GIF width and height in pixels (None: the env's own, 480 480 for the MuJoCo robots)."""
     json: bool = False
     """Print one JSON object instead of a sentence."""
+    allow_import: tuple[str, ...] = ()
+    """Modules that the run's env id (``module:Env-v0``, from its config.json) may import."""
 
 
 def main(argv: list[str], prog: str) -> int:
+    from rlfoundations.envs import allow_import
     from rlfoundations.evaluate import Evaluator, load_policy, record_gif
 
     s = check(tyro.cli(EvalSettings, args=argv, prog=prog))
+    allow_import(list(s.allow_import))
     policy, config = load_policy(s.run_dir)
     evaluator = Evaluator(policy, config["env"], s.episodes, s.seed)
     returns = evaluator()

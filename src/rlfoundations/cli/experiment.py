@@ -79,6 +79,8 @@ class ProbeSettings:
     """Discount factor (default: 0.99, a run's own, or the MDP's own)."""
     run_dir: str | None = None
     """Probe this run's trained policy instead of a fresh one."""
+    allow_import: tuple[str, ...] = ()
+    """Modules that the run's env id (``module:Env-v0``, from its config.json) may import."""
     mdp: str | None = None
     """Probe a tabular MDP instead (built-in name or JSON file): a softmax policy, each
     estimator against the exact gradient."""
@@ -97,6 +99,9 @@ def gradient_main(argv: list[str], prog: str) -> int:
         return _tabular_probe(s)
     policy, env, gamma = None, s.env, 0.99
     if s.run_dir:
+        from rlfoundations.envs import allow_import
+
+        allow_import(list(s.allow_import))
         policy, config = load_policy(s.run_dir)
         env, gamma = config["env"], config.get("gamma", gamma)
     result = probe(env, s.episodes, s.seed, gamma if s.gamma is None else s.gamma, policy)

@@ -32,6 +32,8 @@ class _Resume:
     """The run directory to continue."""
     quiet: bool = False
     """No progress bar."""
+    allow_import: tuple[str, ...] = ()
+    """Modules that the run's env id (``module:Env-v0``, from its config.json) may import."""
 
 
 @dataclass
@@ -55,9 +57,11 @@ def main(argv: list[str], prog: str) -> int:
         print(usage())
         return 0
     if argv[0] == "--resume" or argv[0].startswith("--resume="):
+        from rlfoundations.envs import allow_import
         from rlfoundations.trainer import resume
 
         r = tyro.cli(_Resume, args=argv, prog=prog)
+        allow_import(list(r.allow_import))
         return _report(resume(r.resume, quiet=r.quiet), r.resume)
     cls = settings_class(argv[0])
     argv, prog = argv[1:], f"{prog} {argv[0]}"

@@ -73,6 +73,34 @@ def _native(env_id: str):
     return None
 
 
+ALLOW_IMPORT_VAR = "RLF_ALLOW_IMPORT"
+"""Environment variable: the modules (comma-separated) that an env id read from a file may
+import; ``--allow-import`` sets it, so that worker processes inherit it."""
+
+
+def allow_import(modules: list[str]) -> None:
+    """Let env ids read from files import these modules (``--allow-import``)."""
+    current = [m for m in os.environ.get(ALLOW_IMPORT_VAR, "").split(",") if m]
+    os.environ[ALLOW_IMPORT_VAR] = ",".join(dict.fromkeys([*current, *modules]))
+
+
+def check_trusted_env_id(env_id: object, where: str | os.PathLike[str]) -> str:
+    """An env id read from a file (a received run's config.json): a string, and one that
+    imports a module (Gymnasium's ``module:Env-v0``) only if the user allowed that module
+    on the command line. A run directory from someone else must not make this program
+    import whatever module is installed."""
+    if not isinstance(env_id, str):
+        raise ValueError(f"{where}: 'env' must be a string, got {env_id!r}")
+    if ":" in env_id:
+        module = env_id.partition(":")[0]
+        allowed = os.environ.get(ALLOW_IMPORT_VAR, "").split(",")
+        if module not in allowed:
+            raise ValueError(f"{where}: env {env_id!r} would import the module {module!r}; "
+                             "a run directory does not choose what is imported: pass "
+                             f"--allow-import {module} if you trust it")
+    return env_id
+
+
 def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     """The registered spec of ``env_id``; Gymnasium's error plus a hint when unknown.
 

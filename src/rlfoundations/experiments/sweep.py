@@ -148,6 +148,11 @@ def _run_job(job: Job, run_dir: str | None = None) -> dict:
     folder = Path(where.run_dir)
     try:
         if (folder / CHECKPOINT_FILE).is_file() and (folder / "config.json").is_file():
+            env = str(job.settings.get("env", ""))
+            if ":" in env:  # the sweep's own settings name it: the user's, not the file's
+                from rlfoundations.envs import allow_import
+
+                allow_import([env.partition(":")[0]])
             summary = resume(folder, quiet=True)
         else:
             summary = train(job.algo, **kwargs)
