@@ -218,7 +218,7 @@ class _Control:
         s, mdp, sampler, n = self.s, self.mdp, self.sampler, self.runs
         state = sampler.state.copy()
         live = self.episode < s.episodes
-        self._count_start(state, a, live)
+        self._count_start(a, live)
         nxt, r, terminated, truncated = sampler.step(a)
         a_next = self._act(n, nxt)
         gamma = mdp.gamma
@@ -268,7 +268,8 @@ class _Control:
             alpha = self.s.alpha / self.visits[n, st, at] ** self.s.omega
         Q[n, st, at] += alpha * (target[live] - Q[n, st, at])
 
-    def _count_start(self, state, a, live) -> None:
+    def _count_start(self, a, live) -> None:
+        """The first action of each live run's episode, by episode (``start_action_counts``)."""
         runs = np.flatnonzero((self.sampler.steps == 0) & live)
         self.start_actions[runs, self.episode[runs], a[runs]] += 1
 
@@ -318,8 +319,8 @@ class _Control:
         while (self.episode < s.episodes).any():
             live = self.episode < s.episodes
             t = sampler.steps.copy()  # this step's time index within each run's episode
-            state, a = S_buf[n_runs, t % L], A_buf[n_runs, t % L]
-            self._count_start(state, a, live)
+            a = A_buf[n_runs, t % L]
+            self._count_start(a, live)
             nxt, r, terminated, truncated = sampler.step(a)
             R_buf[n_runs, (t + 1) % L] = r
             S_buf[n_runs, (t + 1) % L] = nxt
