@@ -35,6 +35,20 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
+def output_file(path: str | os.PathLike[str], option: str) -> Path:
+    """A file the user asked for on the command line (``--plot``, ``--gif``, ``-o``): its
+    folder must exist (a typo must not create ``/nonexistent/dir``), and it must not be a
+    folder itself; one line naming ``option`` otherwise."""
+    path = Path(path)
+    if str(path) in ("", "."):
+        raise ValueError(f"{option}: give a file path")
+    if path.is_dir():
+        raise ValueError(f"{option} {path}: is a folder, not a file")
+    if not path.parent.is_dir():
+        raise ValueError(f"{option} {path}: the folder {path.parent} does not exist")
+    return path
+
+
 def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
     path = Path(path)

@@ -214,6 +214,9 @@ class Trainer:
             if resume:
                 raise ValueError("resume needs save=True: the run directory is what resumes")
             return None, []
+        if settings.run_dir is not None and not settings.run_dir.strip():
+            raise ValueError("run_dir is empty: give a folder, or leave it out for "
+                             f"{settings.runs_root}/ALGO-ENV-sSEED-TIME")
         run_dir = (Path(settings.run_dir) if settings.run_dir
                    else default_run_dir(settings.algo, settings))
         if run_dir.exists() and not run_dir.is_dir():

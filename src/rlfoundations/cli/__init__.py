@@ -160,6 +160,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _run(func, args[n:], "rlf " + " ".join(words))
     prefix = tuple(args[:1])
     known = any(w[:1] == prefix for w in COMMANDS)
+    if known and len(args) > 1 and args[1] in HELP:  # rlf mdp --help: its commands
+        print(_usage(prefix))
+        return 0
     what = " ".join(args[:2]) if known else args[0]
     print(f"rlf: error: unknown command {what!r}\n\n{_usage(prefix if known else ())}",
           file=sys.stderr)

@@ -38,8 +38,11 @@ class EvalSettings:
 def main(argv: list[str], prog: str) -> int:
     from rlfoundations.envs import allow_import
     from rlfoundations.evaluate import Evaluator, load_policy, record_gif
+    from rlfoundations.runs import output_file
 
     s = check(tyro.cli(EvalSettings, args=argv, prog=prog))
+    if s.gif is not None:
+        output_file(s.gif, "--gif")
     allow_import(list(s.allow_import))
     policy, config = load_policy(s.run_dir)
     evaluator = Evaluator(policy, config["env"], s.episodes, s.seed)

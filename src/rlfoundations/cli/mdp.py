@@ -244,7 +244,11 @@ def _trace_table(model, res):
 
 
 def solve_main(argv: list[str], prog: str) -> int:
+    from rlfoundations.runs import output_file
+
     settings = tyro.cli(SolveSettings, args=argv, prog=prog)
+    if settings.plot is not None:
+        output_file(settings.plot, "--plot")
     model, res = _solve(settings)
     if settings.json:
         sys.stdout.write(_as_json(model, res, settings) + "\n")

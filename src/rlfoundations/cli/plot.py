@@ -26,9 +26,10 @@ class PlotSettings:
 
 def main(argv: list[str], prog: str) -> int:
     from rlfoundations.plots import overlay
-    from rlfoundations.runs import read_json, read_progress
+    from rlfoundations.runs import output_file, read_json, read_progress
 
     s = tyro.cli(PlotSettings, args=argv, prog=prog)
+    output_file(s.output, "--output")
     if not s.run_dirs:
         raise ValueError("give at least one run directory")
     curves = {}

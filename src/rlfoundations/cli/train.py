@@ -5,9 +5,12 @@ where they come from."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import tyro
@@ -53,16 +56,21 @@ def usage() -> str:
 
 
 def main(argv: list[str], prog: str) -> int:
-    if not argv or argv[0] in HELP:
+    if argv and argv[0] in HELP:
         print(usage())
         return 0
+    if not argv:
+        raise ValueError(f"{prog} needs an algorithm ({', '.join(ALGORITHM_SETTINGS)}) or "
+                         f"--resume RUN_DIR; see {prog} --help")
     if argv[0] == "--resume" or argv[0].startswith("--resume="):
         from rlfoundations.envs import allow_import
         from rlfoundations.trainer import resume
 
         r = tyro.cli(_Resume, args=argv, prog=prog)
         allow_import(list(r.allow_import))
-        return _report(resume(r.resume, quiet=r.quiet), r.resume)
+        with _training_errors(r.resume):
+            summary = resume(r.resume, quiet=r.quiet)
+        return _report(summary, r.resume)
     cls = settings_class(argv[0])
     argv, prog = argv[1:], f"{prog} {argv[0]}"
     # First pass: only --env and --preset (tyro parses them, ignoring the rest), so that the
@@ -76,7 +84,26 @@ def main(argv: list[str], prog: str) -> int:
     from rlfoundations.trainer import Trainer
 
     trainer = Trainer(settings)  # checks every setting first
-    return _report(trainer.run(), trainer.run_dir)
+    with _training_errors(trainer.run_dir):
+        summary = trainer.run()
+    return _report(summary, trainer.run_dir)
+
+
+@contextlib.contextmanager
+def _training_errors(run_dir) -> Iterator[None]:
+    """An env or a loss that raises while training (a simulator that loses its state, say)
+    is one line and exit 2, like bad input; the trainer has saved what was done, and its
+    summary.json holds the error (RLF_DEBUG=1: the traceback)."""
+    try:
+        yield
+    except (ValueError, TypeError, OSError, MemoryError, RecursionError):
+        raise  # the dispatcher's one line already
+    except Exception as exc:
+        if os.environ.get("RLF_DEBUG", "").lower() in ("1", "true", "yes"):
+            raise
+        kept = f"; what it did is kept in {run_dir}/" if run_dir is not None else ""
+        first = (str(exc).splitlines() or [""])[0]
+        raise ValueError(f"training stopped: {type(exc).__name__}: {first}{kept}") from None
 
 
 def defaults_source(cls: type[TrainSettings], where: _Where) -> str:
