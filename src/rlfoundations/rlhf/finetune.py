@@ -119,6 +119,8 @@ class Finetuner:
                  s: RLHFSettings, rng: np.random.Generator, gen: torch.Generator):
         self.policy, self.ref, self.rm, self.lang, self.s = policy, ref, rm, lang, s
         self.rng, self.gen = rng, gen
+        # Plain Adam, not algos.base.adam: that one is fused (another kernel, other floats in
+        # the last bits, so other RLHF results), and importing algos brings in Gymnasium.
         self.opt = torch.optim.Adam(policy.parameters(), lr=s.lr)
         for m in (ref, rm):
             m.requires_grad_(False)
