@@ -100,10 +100,12 @@ def default_run_dir(algo: str, settings: TrainSettings) -> Path:
     return fresh_dir(settings.runs_root, f"{algo}-{settings.env}-s{settings.seed}")
 
 
-# Settings that a resume may change: where the run lives and how it shows (the rest are
-# the run's, and its checkpoint fixes them).
+# Settings that a resume may change: where the run lives, how it shows and how often it
+# saves, none of which changes a number of the run (the rest are the run's, and its
+# checkpoint fixes them).
 RESUME_MAY_CHANGE = frozenset({"run_dir", "runs_root", "save", "overwrite", "quiet",
-                               "preset"})
+                               "preset", "checkpoint_every_s", "checkpoint_every",
+                               "tensorboard"})
 # The keys of config.json besides the settings.
 CONFIG_EXTRAS = frozenset({"algo", "target", "versions"})
 
