@@ -232,7 +232,7 @@ def test_rlf_td_prints_the_figures_and_writes_the_curves(tmp_path, capsys):
                  "--episodes", "60", "--alpha", "0.5", "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["v_star_at_start"] == pytest.approx(optimal_q(make("small-gridworld"))[1])
-    assert summary["online_return_ci"][0] <= summary["online_return_last_10pct"]
+    assert summary["online_return_last_10pct_ci"][0] <= summary["online_return_last_10pct"]
     lines = (out / "curves.csv").read_text().splitlines()
     assert lines[0] == "episode,online_return,q_error_inf" and len(lines) == 61
     assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"

@@ -19,7 +19,6 @@ import numpy as np
 import tyro
 
 from rlfoundations.td.control import CONTROL_ALGOS
-from rlfoundations.td.prediction import PREDICTION_ALGOS
 
 TDAlgo = Literal["sarsa", "q-learning", "expected-sarsa", "double-q", "n-step-sarsa", "soft-q",
                  "mc", "td0", "n-step-td", "td-lambda"]
@@ -84,7 +83,6 @@ def main(argv: list[str], prog: str) -> int:
     if s.gamma is not None:
         mdp = mdp.with_gamma(s.gamma)
     summary, curves = _control(mdp, s) if s.algo in CONTROL_ALGOS else _prediction(mdp, s)
-    assert s.algo in CONTROL_ALGOS + PREDICTION_ALGOS
     if s.out:
         _write(Path(s.out), summary, curves, s)
     if s.json:
@@ -120,9 +118,10 @@ def _control(mdp, s: TDSettings) -> tuple[dict, dict[str, np.ndarray]]:
     within = np.isfinite(value) & (res.V_star_start - value <= gap)
     summary = {
         "algo": s.algo, "mdp": mdp.name, "runs": s.runs, "episodes": s.episodes,
-        "online_return_last_10pct": float(online.mean()), "online_return_ci": _ci(online),
-        "q_error_inf": float(np.nanmean(final_err)), "q_error_ci": _ci(final_err),
-        "greedy_value_at_start": float(np.nanmean(value)), "greedy_value_ci": _ci(value),
+        "online_return_last_10pct": float(online.mean()),
+        "online_return_last_10pct_ci": _ci(online),
+        "q_error_inf": float(np.nanmean(final_err)), "q_error_inf_ci": _ci(final_err),
+        "greedy_value_at_start": float(np.nanmean(value)), "greedy_value_at_start_ci": _ci(value),
         "v_star_at_start": res.V_star_start,
         "runs_within_1pct_of_v_star": float(within.mean()),
         "runs_whose_greedy_policy_never_ends": int(np.isnan(value).sum())}
@@ -165,8 +164,7 @@ def _print_table(summary: dict) -> None:
     for key, value in summary.items():
         if key.endswith("_ci") or not isinstance(value, float):
             continue
-        ci = summary.get(key.replace("_last_10pct", "") + "_ci") or summary.get(
-            key.replace("_inf", "").replace("_at_start", "") + "_ci")
+        ci = summary.get(f"{key}_ci")
         shown = "" if not ci else f"[{ci[0]:.4g}, {ci[1]:.4g}]"
         table.add_row(key.replace("_", " "), f"{value:.4g}", shown)
     Console().print(table)

@@ -32,7 +32,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from rlfoundations.mdp.model import TabularMDP
-from rlfoundations.td.exact import greedy_values, optimal_q, reachable
+from rlfoundations.td.exact import greedy_values, optimal_q, reachable, soft_max
 from rlfoundations.td.sampling import Sampler
 from rlfoundations.td.schedules import Schedule
 
@@ -109,11 +109,22 @@ class ControlResult:
         return self.V_star_start - self.greedy_value
 
 
+def greedy(q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """argmax_a q[r, a] of each row (R, A), a maximizer drawn at random where several tie
+    (random numbers drawn only for those rows)."""
+    a = q.argmax(1)
+    best = q == q[np.arange(len(q)), a][:, None]
+    ties = np.flatnonzero(best.sum(1) > 1)
+    if len(ties):
+        a[ties] = (rng.random((len(ties), q.shape[1])) * best[ties]).argmax(1)
+    return a
+
+
 class _Behaviour:
     """The behaviour policy's choices and probabilities for a batch of runs."""
 
     def __init__(self, s: ControlSettings, mdp: TabularMDP, rng: np.random.Generator):
-        self.s, self.mask, self.rng = s, mdp.q_mask, rng
+        self.s, self.rng = s, rng
 
     def probs(self, q: np.ndarray, avail: np.ndarray, k: np.ndarray) -> np.ndarray:
         """pi(a|s) for rows q (R, A) at episode indices k (R,)."""
@@ -137,11 +148,7 @@ class _Behaviour:
             return np.minimum((cdf <= u).sum(1), q.shape[1] - 1)
         # epsilon-greedy, drawing only what is needed: argmax, a random maximizer where
         # several tie, a random available action where the run explores
-        a = q.argmax(1)
-        best = q == q[np.arange(len(q)), a][:, None]
-        ties = np.flatnonzero(best.sum(1) > 1)
-        if len(ties):
-            a[ties] = (self.rng.random((len(ties), q.shape[1])) * best[ties]).argmax(1)
+        a = greedy(q, self.rng)
         explore = np.flatnonzero(self.rng.random(len(q)) < self.s.epsilon(k))
         if len(explore):
             a[explore] = (self.rng.random((len(explore), q.shape[1]))
@@ -235,7 +242,7 @@ class _Control:
                 pi = self.behaviour.probs(q2, mdp.q_mask[nxt], self.episode)
                 boot = (pi * np.where(np.isfinite(q2), q2, 0.0)).sum(1)
             else:  # soft-q
-                boot = _soft_max(self.Q[n, nxt], float(s.temperature.start))
+                boot = soft_max(self.Q[n, nxt], float(s.temperature.start))
             target = r + np.where(cont > 0, cont * boot, 0.0)
             self._move(self.Q, state, a, target, live)
         self.G += r
@@ -250,13 +257,9 @@ class _Control:
         n = self.runs
         first = self.rng.random(len(n)) < 0.5
         for learner, other, which in ((self.Q, self.Q2, first), (self.Q2, self.Q, ~first)):
-            pick = self._greedy(learner[n, nxt])
+            pick = greedy(learner[n, nxt], self.rng)
             target = r + np.where(cont > 0, cont * other[n, nxt, pick], 0.0)
             self._move(learner, state, a, target, live & which)
-
-    def _greedy(self, q: np.ndarray) -> np.ndarray:
-        best = q == q.max(1, keepdims=True)
-        return (self.rng.random(q.shape) * best).argmax(1)
 
     def _move(self, Q: np.ndarray, state, a, target, live) -> None:
         """Q(s,a) += alpha_t (target - Q(s,a)) in the live runs."""
@@ -362,12 +365,3 @@ class _Control:
         act = np.zeros(len(self.runs), dtype=np.int64)
         target[which], state[which], act[which] = G, S_buf[runs, tw % L], A_buf[runs, tw % L]
         self._move(self.Q, state, act, target, which)
-
-
-def _soft_max(q: np.ndarray, tau: float) -> np.ndarray:
-    """V_soft = tau log sum_a exp(q_a / tau) over the finite entries of each row (R, A)."""
-    m = np.max(q, axis=1, keepdims=True)
-    m = np.where(np.isfinite(m), m, 0.0)
-    with np.errstate(invalid="ignore"):
-        z = np.where(np.isfinite(q), np.exp((q - m) / tau), 0.0)
-    return (m[:, 0] + tau * np.log(z.sum(1)))

@@ -38,6 +38,17 @@ def optimal_q(mdp: TabularMDP, tau: float | None = None) -> tuple[np.ndarray, fl
     return Q, float(V @ (start / start.sum()))
 
 
+def soft_max(q: np.ndarray, tau: float) -> np.ndarray:
+    """V(s) = tau log sum_a exp(Q(s,a) / tau) for each row of ``q`` (R, A), over its finite
+    entries (unavailable actions hold -inf), computed from the row's max; -inf for a row
+    with none."""
+    m = np.max(q, axis=1, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.where(np.isfinite(q), np.exp((q - m) / tau), 0.0)
+        return m[:, 0] + tau * np.log(z.sum(1))
+
+
 def soft_value_iteration(mdp: TabularMDP, tau: float, tol: float = 1e-10,
                          max_iter: int = 1_000_000) -> tuple[np.ndarray, np.ndarray]:
     """(V_tau, Q_tau) of the soft Bellman equation
@@ -57,10 +68,7 @@ def soft_value_iteration(mdp: TabularMDP, tau: float, tol: float = 1e-10,
     P, R = mdp.P_eff, np.where(mdp.q_mask, mdp.R_eff, 0.0)
     for _ in range(max_iter):
         Q = R + mdp.gamma * (P @ V).reshape(S, A)
-        Q = np.where(mdp.action_mask, Q, -np.inf)
-        m = Q.max(1, keepdims=True)
-        m = np.where(np.isfinite(m), m, 0.0)
-        V_new = m[:, 0] + tau * np.log(np.exp((Q - m) / tau).sum(1))
+        V_new = soft_max(np.where(mdp.action_mask, Q, -np.inf), tau)
         V_new[ends] = 0.0
         if np.max(np.abs(V_new - V)) <= tol:
             V = V_new
