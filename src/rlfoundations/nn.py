@@ -187,6 +187,12 @@ def policy_for(settings, observation_space: gym.Space, action_space: gym.Space) 
     get = settings.get if isinstance(settings, dict) else (
         lambda k, d=None: getattr(settings, k, d))
     hidden = get("hidden")
+    algo = get("algo", "")
+    if algo in ("dqn", "sac", "td3"):
+        from rlfoundations.qnets import offpolicy_policy  # it builds on this module
+
+        return offpolicy_policy(algo, hidden, get("activation", "relu"), observation_space,
+                                action_space)  # type: ignore[return-value]
     return make_policy(observation_space, action_space,
                        None if hidden is None else tuple(hidden), get("activation", "relu"),
                        get("policy", "auto"), get("log_std_init", 0.0))
@@ -347,7 +353,12 @@ class NumpyActor(Actor):
 def make_actor(policy: Policy, rng: np.random.Generator,
                action_space: gym.Space | None = None) -> Actor:
     """NumpyActor where it implements the policy's network, else TorchActor (always
-    TorchActor under ``RLF_REFERENCE``, ``rlfoundations.reference``)."""
+    TorchActor under ``RLF_REFERENCE``, ``rlfoundations.reference``). A network with its own
+    ``actor(rng, action_space)`` (the off-policy family's, ``rlfoundations.qnets``) makes its
+    own."""
+    own = getattr(policy, "actor", None)
+    if own is not None:
+        return own(rng, action_space)
     if forced():
         return TorchActor(policy, rng, action_space)
     try:

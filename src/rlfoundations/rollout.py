@@ -290,3 +290,19 @@ def concat_envs(batches: list[Batch]) -> Batch:
                  episode_lengths=[n for b in batches for n in b.episode_lengths],
                  episode_end_steps=[int(o + e) for b, o in zip(batches, offsets, strict=False)
                                     for e in b.episode_end_steps])
+
+
+def concat_time(batches: list[Batch]) -> Batch:
+    """Batches of the same envs one after another: (T_1 + T_2 + ..., N), the episodes in
+    order (their end steps counted from the first batch's start)."""
+    if len(batches) == 1:
+        return batches[0]
+    fields = {"obs": np.concatenate([b.obs[:-1] for b in batches] + [batches[-1].obs[-1:]])}
+    for name in ("actions", "rewards", "terminated", "truncated", "valid"):
+        fields[name] = np.concatenate([getattr(b, name) for b in batches])
+    offsets = np.cumsum([0] + [b.num_steps for b in batches])
+    return Batch(**fields,
+                 episode_returns=[r for b in batches for r in b.episode_returns],
+                 episode_lengths=[n for b in batches for n in b.episode_lengths],
+                 episode_end_steps=[int(o + e) for b, o in zip(batches, offsets, strict=False)
+                                    for e in b.episode_end_steps])

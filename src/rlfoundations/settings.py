@@ -71,43 +71,19 @@ class TrainSettings:
     """Discount factor, in [0, 1]."""
     lr: Positive = 1e-3
     """Adam learning rate (> 0)."""
-    anneal_lr: bool = False
-    """Decay the learning rates linearly to 0 over the budget."""
     adam_eps: Positive = 1e-8
     """Adam's epsilon (torch's default; Stable-Baselines3 and CleanRL use 1e-5 for PPO)."""
     max_grad_norm: Positive | None = None
     """Clip the gradient's global norm to this (None: no clipping)."""
-    policy: Literal["auto", "categorical", "gaussian"] = "auto"
-    """Policy family: auto picks Categorical for Discrete actions, Gaussian for Box."""
     hidden: Layers | None = None
     """Hidden layer sizes of the policy (default: 64 64 for Discrete, 64 for Box)."""
     activation: Literal["relu", "tanh"] = "relu"
     """Hidden-layer activation (policy and value networks)."""
-    log_std_init: Finite = 0.0
-    """Initial log standard deviation of a Gaussian policy (exercise 3: 0)."""
-    ortho_init: bool = False
-    """Orthogonal initialization (gains sqrt 2 hidden, 0.01 policy head, 1 value head; biases
-    0), as Stable-Baselines3 and CleanRL; off: PyTorch's default initialization."""
-    vf_hidden: Layers = (64, 64)
-    """Hidden sizes of the value network (the critic, or REINFORCE's value baseline)."""
-    vf_lr: Positive | None = None
-    """Learning rate of the value network (None: lr)."""
-    vf_coef: NonNegative = 0.5
-    """Weight of the value loss (mean squared error to the returns)."""
-    ent_coef: NonNegative = 0.0
-    """Weight of the entropy bonus."""
-    reward_scale: Positive = 1.0
-    """Multiply rewards by this for learning (values, advantages); logged returns stay raw."""
     normalize_obs: bool = False
     """Normalize observations by their running mean and variance (clipped to +-clip_obs),
     frozen at evaluation and saved with the model (Stable-Baselines3's VecNormalize)."""
     clip_obs: Positive = 10.0
     """Clip normalized observations to +-this."""
-    normalize_reward: bool = False
-    """Scale rewards for learning by the running std of the discounted return (VecNormalize,
-    CleanRL's NormalizeReward; replaces reward_scale); logged returns stay raw."""
-    clip_reward: Positive = 10.0
-    """Clip scaled rewards to +-this."""
     eval_every: NonNegativeInt = 4096
     """Evaluate every this many env steps (0: only at the end)."""
     eval_episodes: Count = 20
@@ -154,7 +130,38 @@ class TrainSettings:
 
 
 @dataclass
-class ReinforceSettings(TrainSettings):
+class OnPolicySettings(TrainSettings):
+    """Settings of the on-policy path (``algos.base.OnPolicyAlgorithm``): the policy family,
+    its critic V_phi, the loss's weights and the reward scaling."""
+
+    anneal_lr: bool = False
+    """Decay the learning rates linearly to 0 over the budget."""
+    policy: Literal["auto", "categorical", "gaussian"] = "auto"
+    """Policy family: auto picks Categorical for Discrete actions, Gaussian for Box."""
+    log_std_init: Finite = 0.0
+    """Initial log standard deviation of a Gaussian policy (exercise 3: 0)."""
+    ortho_init: bool = False
+    """Orthogonal initialization (gains sqrt 2 hidden, 0.01 policy head, 1 value head; biases
+    0), as Stable-Baselines3 and CleanRL; off: PyTorch's default initialization."""
+    vf_hidden: Layers = (64, 64)
+    """Hidden sizes of the value network (the critic, or REINFORCE's value baseline)."""
+    vf_lr: Positive | None = None
+    """Learning rate of the value network (None: lr)."""
+    vf_coef: NonNegative = 0.5
+    """Weight of the value loss (mean squared error to the returns)."""
+    ent_coef: NonNegative = 0.0
+    """Weight of the entropy bonus."""
+    reward_scale: Positive = 1.0
+    """Multiply rewards by this for learning (values, advantages); logged returns stay raw."""
+    normalize_reward: bool = False
+    """Scale rewards for learning by the running std of the discounted return (VecNormalize,
+    CleanRL's NormalizeReward; replaces reward_scale); logged returns stay raw."""
+    clip_reward: Positive = 10.0
+    """Clip scaled rewards to +-this."""
+
+
+@dataclass
+class ReinforceSettings(OnPolicySettings):
     """REINFORCE (lesson 71.5); defaults are the lesson's."""
 
     algo: ClassVar[str] = "reinforce"
@@ -188,7 +195,7 @@ class ReinforceSettings(TrainSettings):
 
 
 @dataclass
-class ActorCriticSettings(TrainSettings):
+class ActorCriticSettings(OnPolicySettings):
     """Settings of the algorithms that learn from fixed-length rollouts with a critic."""
 
     total_timesteps: Count = 100_000
@@ -259,8 +266,115 @@ class PPOSettings(ActorCriticSettings):
                              "advantage is always 0, so nothing would be learned)")
 
 
+
+@dataclass
+class OffPolicySettings(TrainSettings):
+    """Settings of the off-policy path (``algos.offpolicy.OffPolicyAlgorithm``): transitions
+    go into a replay buffer, minibatches come out of it, target networks follow by Polyak
+    averaging. Names and defaults as Stable-Baselines3's."""
+
+    total_timesteps: Count = 100_000
+    """Env steps to train for (the budget)."""
+    buffer_size: Annotated[int, Ge(1), Le(2**31 - 1)] = 1_000_000
+    """Transitions the replay buffer holds (a ring: the oldest go first)."""
+    learning_starts: NonNegativeInt = 100
+    """Env steps of uniformly random actions before learning starts."""
+    batch_size: Count = 256
+    """Transitions in each minibatch."""
+    train_freq: Count = 1
+    """Env steps (per env) between rounds of gradient steps."""
+    gradient_steps: Count = 1
+    """Gradient steps in each round."""
+    tau: Annotated[float, Gt(0), Le(1)] = 0.005
+    """Polyak coefficient: theta' <- tau theta + (1 - tau) theta' (1: a hard copy)."""
+    target_update_interval: Count = 1
+    """Gradient steps between target updates (DQN: env steps, as Stable-Baselines3)."""
+    n_step: Annotated[int, Ge(1), Le(1000)] = 1
+    """n-step returns: r_t + gamma r_t+1 + ... + gamma^(n-1) r_t+n-1 + gamma^n Q(s_t+n)."""
+    hidden: Layers | None = None
+    """Hidden layer sizes of the actor and every critic (default: the algorithm's)."""
+    eval_every: NonNegativeInt = 10_000
+    eval_episodes: Count = 10
+    checkpoint_every_s: NonNegative = 300.0
+    """Write a checkpoint every this many seconds (0: only at the start and the end); a
+    checkpoint holds the replay buffer (at 1M transitions, hundreds of MB)."""
+    steps_per_batch: Count = 1000
+    """Env steps between the trainer's log rows (one progress row of averaged metrics per
+    this many steps; collection and gradient steps interleave inside)."""
+    fast_update: bool = True
+    """Take the gradient steps on the fast path (stacked critics, no critic gradients in
+    the actor's loss); False: the plain autograd reference."""
+
+    @property
+    def budget(self) -> int:
+        return self.total_timesteps
+
+    def cross_check(self) -> None:
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"batch_size ({self.batch_size}) must be at most buffer_size "
+                             f"({self.buffer_size})")
+
+
+@dataclass
+class DQNSettings(OffPolicySettings):
+    """DQN (Mnih et al. 2015), Double DQN as a setting; defaults are Stable-Baselines3's."""
+
+    algo: ClassVar[str] = "dqn"
+
+    lr: Positive = 1e-4
+    batch_size: Count = 32
+    learning_starts: NonNegativeInt = 100
+    train_freq: Count = 4
+    tau: Annotated[float, Gt(0), Le(1)] = 1.0
+    target_update_interval: Count = 10_000
+    max_grad_norm: Positive | None = 10.0
+    exploration_fraction: Unit = 0.1
+    """Fraction of the budget over which epsilon falls linearly from its initial value."""
+    exploration_initial_eps: Unit = 1.0
+    """Epsilon of the epsilon-greedy behaviour policy at the start."""
+    exploration_final_eps: Unit = 0.05
+    """Epsilon after exploration_fraction of the budget."""
+    double_q: bool = False
+    """Double DQN: the online network picks argmax_a' Q(s', a'), the target network values it."""
+    loss: Literal["huber", "mse"] = "huber"
+    """Huber (smooth L1, as Stable-Baselines3) or squared TD error."""
+
+
+@dataclass
+class SACSettings(OffPolicySettings):
+    """SAC (Haarnoja et al. 2018); defaults are Stable-Baselines3's."""
+
+    algo: ClassVar[str] = "sac"
+
+    lr: Positive = 3e-4
+    ent_coef: Positive | Literal["auto"] = "auto"
+    """alpha, the entropy temperature: a number, or auto (learned to target_entropy)."""
+    ent_coef_init: Positive = 1.0
+    """alpha at the start, with ent_coef auto."""
+    target_entropy: Finite | Literal["auto"] = "auto"
+    """The entropy alpha is tuned to (auto: -dim(A))."""
+
+
+@dataclass
+class TD3Settings(OffPolicySettings):
+    """TD3 (Fujimoto et al. 2018); defaults are Stable-Baselines3's."""
+
+    algo: ClassVar[str] = "td3"
+
+    lr: Positive = 1e-3
+    policy_delay: Count = 2
+    """Critic updates per actor update (and per target update)."""
+    target_policy_noise: NonNegative = 0.2
+    """Std of the noise added to the target action (target policy smoothing)."""
+    target_noise_clip: NonNegative = 0.5
+    """Clip of that noise."""
+    action_noise: NonNegative = 0.1
+    """Std of the Gaussian exploration noise, in units of half the action range."""
+
+
 ALGORITHM_SETTINGS: dict[str, type[TrainSettings]] = {
-    cls.algo: cls for cls in (ReinforceSettings, A2CSettings, PPOSettings)}
+    cls.algo: cls for cls in (ReinforceSettings, A2CSettings, PPOSettings, DQNSettings,
+                              SACSettings, TD3Settings)}
 
 
 def settings_class(algo: str) -> type[TrainSettings]:

@@ -182,7 +182,7 @@ class Trainer:
         spec = check_env_id(settings.env)
         self.collector = Collector(self.envs, self.agent.actor, settings.seed,
                                    spec.max_episode_steps or 100_000,
-                                   transform=self.agent.obs_normalizer)
+                                   transform=self.agent.collect_transform)
         self.evaluator = Evaluator(self.agent.policy, settings.env, settings.eval_episodes,
                                    settings.seed + 10_000, lean=settings.lean_env)
         columns = EPISODE_COLUMNS + ["update", *self.agent.metrics] + EVAL_COLUMNS

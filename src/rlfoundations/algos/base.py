@@ -41,9 +41,14 @@ from rlfoundations.checkpoint import load_state_tensors, state_tensors
 from rlfoundations.nn import Actor, Policy, make_actor, orthogonal_init, policy_for, value_for
 from rlfoundations.normalization import ObservationNormalizer, RewardScaler
 from rlfoundations.rollout import Batch, Collector, concat_envs
-from rlfoundations.settings import ActorCriticSettings, ReinforceSettings, TrainSettings
+from rlfoundations.settings import (
+    ActorCriticSettings,
+    OnPolicySettings,
+    ReinforceSettings,
+    TrainSettings,
+)
 
-SettingsT = TypeVar("SettingsT", bound=TrainSettings)
+SettingsT = TypeVar("SettingsT", bound=OnPolicySettings)
 
 
 @runtime_checkable
@@ -59,7 +64,11 @@ class Algorithm(Protocol):
     actor: Actor
     obs_normalizer: ObservationNormalizer | None
     """The running observation statistics the policy acts on (also ``policy.obs_normalizer``),
-    or None: the collector moves them, model.safetensors stores them as "obs_norm.*"."""
+    or None: model.safetensors stores them as "obs_norm.*"."""
+    collect_transform: Any
+    """What the collector applies to observations before the actor sees them and the batch
+    keeps them (the on-policy path: the normalizer, which moves its statistics; the
+    off-policy one: None, its buffer keeps raw observations)."""
     env_steps: int
     """Env transitions collected so far (autoreset steps excluded)."""
     episodes: int
@@ -201,6 +210,12 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         raise NotImplementedError
 
     # ---------------------------------------------------------------------- the path
+    @property
+    def collect_transform(self) -> ObservationNormalizer | None:
+        """The collector normalizes (and moves the statistics): batches hold what the
+        policy saw."""
+        return self.obs_normalizer
+
     def modules(self) -> dict[str, nn.Module]:
         return {"policy": self.policy} | ({"value": self.value} if self.value else {})
 
