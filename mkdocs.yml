@@ -107,6 +107,7 @@ nav:
   - Guides:
       - Tabular MDPs: mdp.md
       - Tabular TD learning: td.md
+      - Off-policy (DQN, SAC, TD3): offpolicy.md
       - Exercise 4, REINFORCE and RLHF: rlhf.md
   - Results:
       - Experiments: experiments.md

@@ -64,3 +64,25 @@ def test_reinforce_inverted_pendulum_every_seed(seed):
     r = train("reinforce", env="InvertedPendulum-v5", seed=seed, stop_when_solved=True,
               save=False, quiet=True)
     assert r["solved"], r
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_sac_pendulum_solves_with_its_preset(seed):
+    """The Zoo's Pendulum-v1 entry (20k steps, lr 1e-3): SB3 reaches about -150."""
+    r = train("sac", env="Pendulum-v1", seed=seed, eval_every=2000, stop_when_solved=True,
+              save=False, quiet=True)
+    assert r["solved"] and r["final_eval_mean"] >= -200, r
+
+
+def test_td3_pendulum_solves_with_its_preset():
+    r = train("td3", env="Pendulum-v1", seed=0, eval_every=2000, stop_when_solved=True,
+              save=False, quiet=True)
+    assert r["solved"], r
+
+
+@pytest.mark.parametrize("double_q", [False, True])
+def test_dqn_cartpole_learns_with_its_preset(double_q):
+    """The Zoo's CartPole-v1 entry (200k steps); SB3's final evaluation there is about 435."""
+    r = train("dqn", env="CartPole-v1", seed=0, double_q=double_q, eval_every=10_000,
+              save=False, quiet=True)
+    assert r["final_eval_mean"] >= 300, r

@@ -17,8 +17,10 @@ so before it offers two threads, the chooser runs the kernels of an update (line
 and the stacked ``baddbmm`` of the fast PPO path, forward and backward) at one and at two
 threads and compares the bytes (:func:`bit_identical_across_threads`). Where they differ it
 keeps one thread and says so in ``note`` (the run's summary records it).
-``tests/test_threads.py`` also checks whole HalfCheetah updates. With the timed choice,
-collection and evaluation run on one thread.
+``tests/test_threads.py`` also checks whole HalfCheetah updates. The trainer times a
+batch's collection and update together (the off-policy family learns while it collects;
+the on-policy actors act in numpy, which torch's count does not reach); evaluation runs on
+one thread.
 """
 
 from __future__ import annotations

@@ -406,14 +406,16 @@ class Trainer:
 
     def _collect_and_update(self) -> tuple[Batch, dict[str, float] | None]:
         """The batch and the update's metrics, timed into train_s and train_cpu_s; no update
-        on a batch of nothing but autoreset steps (it has nothing to learn)."""
+        on a batch of nothing but autoreset steps (it has nothing to learn). The thread
+        chooser times the two together: the off-policy family learns while it collects."""
         cpu_clock = time.thread_time if self.threads.max_threads == 1 else time.process_time
         wall0, cpu0 = time.perf_counter(), cpu_clock()
-        batch = self.agent.collect(self.collector)
         metrics = None
-        if batch.num_steps:
-            with self.threads.update() as n:
+        with self.threads.update() as n:
+            batch = self.agent.collect(self.collector)
+            if batch.num_steps:
                 metrics = self.agent.update(batch)
+        if metrics is not None:
             used = self.state.updates_by_torch_threads
             used[str(n)] = used.get(str(n), 0) + 1
         self.state.train_s += time.perf_counter() - wall0

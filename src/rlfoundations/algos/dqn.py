@@ -85,7 +85,7 @@ class DQN(OffPolicyAlgorithm[DQNSettings]):
             y = data["rewards"] + data["discounts"] * data["not_done"] * v_next
         q = self.policy(data["obs"]).gather(-1, data["actions"].long().unsqueeze(-1)).squeeze(-1)
         loss = F.smooth_l1_loss(q, y) if s.loss == "huber" else F.mse_loss(q, y)
-        norm = self.step("q", loss, list(self.policy.parameters()))
+        norm = self.step("q", loss, list(self.policy.parameters()), norm=True)
         return {"q_loss": float(loss.detach()), "q_mean": float(q.detach().mean()),
                 "grad_norm": norm, "epsilon": self.epsilon()}
 

@@ -26,6 +26,7 @@ the networks (``build``), the behaviour (``actor``) and one gradient step (``lea
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any, ClassVar, Generic, TypeVar, get_args, get_origin
 
 import gymnasium as gym
@@ -193,14 +194,18 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
         means = {k: v / self._count for k, v in self._sums.items()} if self._count else {}
         return means | {"grad_steps": float(self.grad_steps), "lr": self.s.lr}
 
-    def step(self, name: str, loss: torch.Tensor, params: list[nn.Parameter]) -> float:
-        """One step of optimizer ``name`` on ``loss``; the gradient norm before clipping."""
+    def step(self, name: str, loss: torch.Tensor, params: list[nn.Parameter],
+             norm: bool = False) -> float:
+        """One step of optimizer ``name`` on ``loss``; the gradient norm before clipping
+        (computed only with ``norm`` or max_grad_norm, else NaN: it costs a pass over the
+        gradients)."""
         opt = self.optimizers[name]
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        norm = grad_norm(params, self.s.max_grad_norm)
+        value = (grad_norm(params, self.s.max_grad_norm)
+                 if norm or self.s.max_grad_norm is not None else math.nan)
         opt.step()
-        return norm
+        return value
 
     def adam(self, params: list[nn.Parameter]) -> torch.optim.Optimizer:
         return adam([{"params": params, "lr": self.s.lr}], self.s.adam_eps)

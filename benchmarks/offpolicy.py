@@ -1,0 +1,279 @@
+"""Off-policy learning: ours (DQN, SAC, TD3) against Stable-Baselines3, side by side.
+
+    python benchmarks/offpolicy.py throughput [--algos sac td3] [--envs HalfCheetah-v5 Hopper-v5]
+                                              [--seeds 0 1] [--learning-steps 20000]
+    python benchmarks/offpolicy.py solve      [--cases dqn:CartPole-v1 sac:Pendulum-v1
+                                               sac:InvertedDoublePendulum-v5] [--seeds 0 1 2]
+    python benchmarks/offpolicy.py table      RESULTS.json [RESULTS.json ...]
+    (each run section also takes --out RESULTS.json and --systems ours ours-1t sb3)
+
+Sections:
+
+throughput  Identical settings, the RL Zoo's (``benchmarks/presets/zoo-<ALGO>-<ENV>.json``,
+            which ours reads with ``--preset``; SB3 gets the same numbers under its own
+            names): env steps per second of the *learning phase*, from ``learning_starts``
+            (10k random steps, excluded) over ``--learning-steps`` more. Systems: ``ours``
+            as its preset runs (``torch_threads auto``: one or two threads, timed), ``ours-1t``
+            at one torch thread, ``sb3`` at one torch thread (its fastest here).
+solve       Time to solve with no flags: ours with its built-in preset, SB3 with the Zoo's
+            settings, one rule for both (``_common.Judge``: a deterministic 10-episode
+            evaluation after each multiple of ``EVAL_EVERY`` env steps, evaluation time
+            excluded; stop when the mean reaches the target).
+
+Every finished run is added to ``--out`` at once (rewritten atomically), and a rerun with the
+same ``--out`` skips the runs already there. Run as a script, this folder would shadow the
+``mujoco`` package: ``_path`` moves it to the end of sys.path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import _common
+import _path  # before anything imports mujoco: this file's name would shadow it
+
+PRESETS = _path.HERE / "presets"
+EVAL_EPISODES = 10
+TARGETS = {"CartPole-v1": 475.0, "Pendulum-v1": -200.0, "InvertedDoublePendulum-v5": 9100.0,
+           "InvertedPendulum-v5": 950.0}
+EVAL_EVERY = {"CartPole-v1": 1000, "Pendulum-v1": 1000, "InvertedDoublePendulum-v5": 5000,
+              "InvertedPendulum-v5": 1000}
+SOLVE_BUDGET = {"CartPole-v1": 200_000, "Pendulum-v1": 20_000,
+                "InvertedDoublePendulum-v5": 300_000, "InvertedPendulum-v5": 100_000}
+
+
+def zoo(algo: str, env_id: str) -> dict:
+    return json.loads((PRESETS / f"zoo-{algo}-{env_id}.json").read_text())
+
+
+# ------------------------------------------------------------------------ Stable-Baselines3
+def sb3_model(algo: str, env_id: str, seed: int):
+    """SB3's algorithm with the Zoo's settings for (algo, env), one torch thread."""
+    import gymnasium as gym
+    import numpy as np
+    import stable_baselines3 as sb3
+    import torch
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    torch.set_num_threads(1)
+    p = zoo(algo, env_id)
+    env = gym.make(env_id)
+    kw = dict(learning_rate=p.get("lr"), buffer_size=p.get("buffer_size"),
+              learning_starts=p.get("learning_starts"), batch_size=p.get("batch_size"),
+              gamma=p.get("gamma"), train_freq=p.get("train_freq"),
+              gradient_steps=p.get("gradient_steps"), tau=p.get("tau"),
+              target_update_interval=p.get("target_update_interval"),
+              exploration_fraction=p.get("exploration_fraction"),
+              exploration_final_eps=p.get("exploration_final_eps"))
+    kw = {k: v for k, v in kw.items() if v is not None}
+    if "hidden" in p:
+        kw["policy_kwargs"] = {"net_arch": list(p["hidden"])}
+    if algo == "td3":
+        n = env.action_space.shape[0]
+        kw["action_noise"] = NormalActionNoise(np.zeros(n), p["action_noise"] * np.ones(n))
+    cls = {"dqn": sb3.DQN, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
+    return cls("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **kw), env
+
+
+def sb3_throughput(algo: str, env_id: str, seed: int, learning_steps: int) -> dict:
+    """SB3's learning-phase rate: wall and CPU time from learning_starts to the end."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    model, env = sb3_model(algo, env_id, seed)
+    starts = model.learning_starts
+    marks: dict[str, float] = {}
+
+    class Clock(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps == starts:
+                marks["t0"], marks["c0"] = time.perf_counter(), time.thread_time()
+            return True
+
+    model.learn(total_timesteps=starts + learning_steps, callback=Clock())
+    wall, cpu = time.perf_counter() - marks["t0"], time.thread_time() - marks["c0"]
+    env.close()
+    return {"steps_per_s": learning_steps / wall, "cpu_steps_per_s": learning_steps / cpu,
+            "torch_threads": {"1": 1}}
+
+
+def sb3_solve(algo: str, env_id: str, seed: int) -> dict:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    model, env = sb3_model(algo, env_id, seed)
+    judge = _common.Judge(env_id, seed, lambda obs: model.predict(obs, deterministic=True)[0],
+                          EVAL_EVERY[env_id], target=TARGETS[env_id], episodes=EVAL_EPISODES)
+
+    class SolvedRule(BaseCallback):
+        def _on_training_start(self) -> None:
+            judge.start()
+
+        def _on_step(self) -> bool:
+            judge.after_update(self.num_timesteps)
+            return not judge.solved
+
+    model.learn(total_timesteps=SOLVE_BUDGET[env_id], callback=SolvedRule())
+    r = judge.result("sb3")
+    env.close()
+    return {"solved": r.solved, "train_s": r.time_s, "train_cpu_s": r.cpu_s,
+            "env_steps": r.env_steps, "eval_mean": r.eval_mean}
+
+
+# ------------------------------------------------------------------------ ours
+def ours_throughput(algo: str, env_id: str, seed: int, learning_steps: int,
+                    threads: int | str) -> dict:
+    """Our learning-phase rate, from progress.csv: the update rows at learning_starts and at
+    the end (train wall time counts collection and updates only)."""
+    from rlfoundations import train
+    from rlfoundations.runs import read_progress
+
+    starts = zoo(algo, env_id)["learning_starts"]
+    with tempfile.TemporaryDirectory() as tmp:
+        s = train(algo, env=env_id, seed=seed, preset=str(PRESETS / f"zoo-{algo}-{env_id}.json"),
+                  total_timesteps=starts + learning_steps, eval_every=0, eval_episodes=1,
+                  torch_threads=threads, run_dir=tmp + "/run", checkpoint_every_s=0,
+                  quiet=True)
+        rows = read_progress(tmp + "/run", "update")
+    at = {r["env_steps"]: r["wall_s"] for r in rows}
+    wall = at[s["env_steps"]] - at[starts]
+    cpu = s["train_cpu_s"] * wall / s["train_wall_s"]  # the learning phase's share
+    return {"steps_per_s": learning_steps / wall, "cpu_steps_per_s": learning_steps / cpu,
+            "torch_threads": s["updates_by_torch_threads"]}
+
+
+def ours_solve(algo: str, env_id: str, seed: int) -> dict:
+    from rlfoundations import train
+
+    every = EVAL_EVERY[env_id]
+    s = train(algo, env=env_id, seed=seed, eval_every=every, eval_episodes=EVAL_EPISODES,
+              steps_per_batch=min(every, 1000), target=TARGETS[env_id],
+              stop_when_solved=True, save=False, quiet=True)
+    solved = bool(s["solved"])
+    return {"solved": solved,
+            "train_s": s["solved_at_train_wall_s"] if solved else s["train_wall_s"],
+            "env_steps": s["solved_at_env_steps"] if solved else s["env_steps"],
+            "train_cpu_s": s["train_cpu_s"], "eval_mean": s["final_eval_mean"]}
+
+
+# ------------------------------------------------------------------------ running
+def runs(args):
+    if args.section == "throughput":
+        for env_id in args.envs:
+            for algo in args.algos:
+                for seed in args.seeds:
+                    systems = args.systems if seed % 2 == 0 else args.systems[::-1]
+                    for system in systems:
+                        yield system, f"{algo}:{env_id}", seed, _throughput(
+                            system, algo, env_id, seed, args.learning_steps)
+    else:
+        for case in args.cases:
+            algo, env_id = case.split(":")
+            for seed in args.seeds:
+                for system in [s for s in args.systems if s != "ours-1t"]:
+                    yield system, case, seed, (
+                        (lambda a=algo, e=env_id, s=seed: sb3_solve(a, e, s)) if system == "sb3"
+                        else (lambda a=algo, e=env_id, s=seed: ours_solve(a, e, s)))
+
+
+def _throughput(system, algo, env_id, seed, steps):
+    if system == "sb3":
+        return lambda: sb3_throughput(algo, env_id, seed, steps)
+    threads = 1 if system == "ours-1t" else "auto"
+    return lambda: ours_throughput(algo, env_id, seed, steps, threads)
+
+
+def run_section(args) -> None:
+    from rlfoundations.runs import write_json
+
+    out = Path(args.out)
+    record = (json.loads(out.read_text()) if out.exists()
+              else {"machine": _common.machine(), "results": []})
+    steps = args.learning_steps if args.section == "throughput" else None
+    done = {(r["section"], r["system"], r["case"], r["seed"], r.get("steps"))
+            for r in record["results"]}
+    for system, case, seed, thunk in runs(args):
+        key = (args.section, system, case, seed, steps)
+        if key in done:
+            print(f"# {key} already in {out}: skipped", flush=True)
+            continue
+        t0 = time.perf_counter()
+        try:
+            r = thunk()
+        except Exception as exc:  # one failing run does not sink the others  # noqa: BLE001
+            r = {"error": f"{type(exc).__name__}: {exc}"}
+        r |= {"section": args.section, "system": system, "case": case, "seed": seed,
+              "steps": steps, "elapsed_s": time.perf_counter() - t0,
+              "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+        record["results"].append(r)
+        write_json(out, record)
+        print(json.dumps(r), flush=True)
+    print_tables(record["results"])
+
+
+def med(xs) -> float:
+    xs = [x for x in xs if x is not None]
+    return float(statistics.median(xs)) if xs else float("nan")
+
+
+def print_tables(results: list[dict]) -> None:
+    ok = [r for r in results if "error" not in r]
+    for r in results:
+        if "error" in r:
+            print(f"# failed: {r['system']} {r['case']} seed {r['seed']}: {r['error']}")
+    tp = [r for r in ok if r["section"] == "throughput"]
+    if tp:
+        print("\n| case | system | steps/s (median) | CPU steps/s | vs SB3 (wall) | seeds |")
+        print("|---|---|---:|---:|---:|---:|")
+        for case in dict.fromkeys(r["case"] for r in tp):
+            base = med(r["steps_per_s"] for r in tp if r["case"] == case
+                       and r["system"] == "sb3")
+            for system in ("ours", "ours-1t", "sb3"):
+                rs = [r for r in tp if r["case"] == case and r["system"] == system]
+                if rs:
+                    rate = med(r["steps_per_s"] for r in rs)
+                    print(f"| {case} | {system} | {rate:.1f} | "
+                          f"{med(r['cpu_steps_per_s'] for r in rs):.1f} | "
+                          f"{rate / base:.2f}x | {len(rs)} |")
+    sv = [r for r in ok if r["section"] == "solve"]
+    if sv:
+        print("\n| case | system | median s to solve | median steps | solved | SB3 / ours |")
+        print("|---|---|---:|---:|---:|---:|")
+        for case in dict.fromkeys(r["case"] for r in sv):
+            base = med(r["train_s"] for r in sv if r["case"] == case and r["system"] == "sb3")
+            for system in ("ours", "sb3"):
+                rs = [r for r in sv if r["case"] == case and r["system"] == system]
+                if rs:
+                    t = med(r["train_s"] for r in rs)
+                    print(f"| {case} | {system} | {t:.1f} | {med(r['env_steps'] for r in rs):.0f}"
+                          f" | {sum(r['solved'] for r in rs)}/{len(rs)} | {base / t:.1f}x |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("section", choices=["throughput", "solve", "table"])
+    parser.add_argument("files", nargs="*", help="RESULTS.json files (table)")
+    parser.add_argument("--algos", nargs="+", default=["sac", "td3"])
+    parser.add_argument("--envs", nargs="+", default=["HalfCheetah-v5", "Hopper-v5"])
+    parser.add_argument("--cases", nargs="+", default=["dqn:CartPole-v1", "sac:Pendulum-v1",
+                                                       "sac:InvertedDoublePendulum-v5"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=None)
+    parser.add_argument("--learning-steps", type=int, default=20_000)
+    parser.add_argument("--systems", nargs="+", default=["ours", "ours-1t", "sb3"])
+    parser.add_argument("--out", default="build/offpolicy.json")
+    args = parser.parse_args()
+    if args.section == "table":
+        results = [r for f in args.files for r in json.loads(Path(f).read_text())["results"]]
+        print_tables(results)
+        return
+    if args.seeds is None:
+        args.seeds = [0, 1] if args.section == "throughput" else [0, 1, 2]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    run_section(args)
+
+
+if __name__ == "__main__":
+    main()
