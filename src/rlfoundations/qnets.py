@@ -55,17 +55,24 @@ class TwinQ(nn.Module):
             self.register_parameter(f"b{i}", nn.Parameter(
                 torch.empty(self.k, 1, n_out).uniform_(-bound, bound)))
 
-    def layers(self, detach: bool = False) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def layers(self, detach: bool = False, first: int | None = None
+               ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) of each layer, stacked over the critics (only the ``first`` ones
+        if given), detached with ``detach``."""
         ws = [(getattr(self, f"w{i}"), getattr(self, f"b{i}")) for i in range(self.n_layers)]
+        if first is not None:
+            ws = [(w[:first], b[:first]) for w, b in ws]
         return [(w.detach(), b.detach()) for w, b in ws] if detach else ws
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor,
-                detach_params: bool = False) -> torch.Tensor:
-        """All K critics as batched matrix products, (K, B). ``detach_params``: no gradient
-        reaches the critics' parameters (the actor's loss needs dQ/da only)."""
+                detach_params: bool = False, first: int | None = None) -> torch.Tensor:
+        """All K critics (or the ``first`` ones) as batched matrix products, (K, B).
+        ``detach_params``: no gradient reaches the critics' parameters (the actor's loss
+        needs dQ/da only)."""
         x = torch.cat([obs, actions], -1)
-        h = x.unsqueeze(0).expand(self.k, *x.shape)
-        for i, (w, b) in enumerate(self.layers(detach_params)):
+        layers = self.layers(detach_params, first)
+        h = x.unsqueeze(0).expand(layers[0][0].shape[0], *x.shape)
+        for i, (w, b) in enumerate(layers):
             h = torch.baddbmm(b, h, w)
             if i < self.n_layers - 1:
                 h = self.act(h)

@@ -80,7 +80,7 @@ class TD3(OffPolicyAlgorithm[TD3Settings]):
         out = {"q_loss": float(q_loss.detach()), "q_mean": float(q.detach().mean())}
         if (self.grad_steps + 1) % s.policy_delay == 0:
             mu = self.policy(obs)
-            q1 = (self.q(obs, mu, detach_params=True)[0] if fast
+            q1 = (self.q(obs, mu, detach_params=True, first=1)[0] if fast
                   else self.q.forward_reference(obs, mu)[0])
             actor_loss = -q1.mean()  # L_mu = -E[Q_1(s, mu(s))]
             self.step("actor", actor_loss, list(self.policy.parameters()))
