@@ -17,10 +17,10 @@ so before it offers two threads, the chooser runs the kernels of an update (line
 and the stacked ``baddbmm`` of the fast PPO path, forward and backward) at one and at two
 threads and compares the bytes (:func:`bit_identical_across_threads`). Where they differ it
 keeps one thread and says so in ``note`` (the run's summary records it).
-``tests/test_threads.py`` also checks whole HalfCheetah updates. The trainer times a
-batch's collection and update together (the off-policy family learns while it collects;
-the on-policy actors act in numpy, which torch's count does not reach); evaluation runs on
-one thread.
+``tests/test_threads.py`` also checks whole HalfCheetah updates. The algorithm holds the
+trainer's chooser and times its own learning with it (``learning(chooser)``): an on-policy
+update, or an off-policy round of gradient steps, which interleave with collection inside
+one trainer batch. Collection and evaluation run on one thread.
 """
 
 from __future__ import annotations
@@ -101,6 +101,8 @@ class ThreadChooser:
         self._chosen = 0
         self._current: int | None = None
         self._warm: set[int] = set()
+        self.used: dict[str, int] = {}
+        """Updates made with each count, by count (the trainer's RunState holds this dict)."""
 
     @property
     def max_threads(self) -> int:
@@ -118,6 +120,7 @@ class ThreadChooser:
             yield n
         finally:
             self.record(n, time.perf_counter() - start)
+            self.used[str(n)] = self.used.get(str(n), 0) + 1
             torch.set_num_threads(self.between_updates)
 
     def _next(self) -> int:
@@ -153,3 +156,8 @@ class ThreadChooser:
             self.times[n].append(seconds)
         else:
             self._warm.add(n)
+
+
+def learning(chooser: ThreadChooser | None) -> contextlib.AbstractContextManager:
+    """``chooser.update()``, or nothing for an algorithm used without a trainer."""
+    return contextlib.nullcontext() if chooser is None else chooser.update()

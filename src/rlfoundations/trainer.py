@@ -191,6 +191,8 @@ class Trainer:
         self._last_good: dict[str, torch.Tensor] | None = None
         if resume:
             self._restore()
+        self.agent.threads = self.threads
+        self.threads.used = self.state.updates_by_torch_threads  # counted as it chooses
 
     @contextlib.contextmanager
     def _torch_globals(self) -> Iterator[None]:
@@ -406,18 +408,12 @@ class Trainer:
 
     def _collect_and_update(self) -> tuple[Batch, dict[str, float] | None]:
         """The batch and the update's metrics, timed into train_s and train_cpu_s; no update
-        on a batch of nothing but autoreset steps (it has nothing to learn). The thread
-        chooser times the two together: the off-policy family learns while it collects."""
+        on a batch of nothing but autoreset steps (it has nothing to learn). The algorithm
+        times its learning with the thread chooser (``threads.learning``)."""
         cpu_clock = time.thread_time if self.threads.max_threads == 1 else time.process_time
         wall0, cpu0 = time.perf_counter(), cpu_clock()
-        metrics = None
-        with self.threads.update() as n:
-            batch = self.agent.collect(self.collector)
-            if batch.num_steps:
-                metrics = self.agent.update(batch)
-        if metrics is not None:
-            used = self.state.updates_by_torch_threads
-            used[str(n)] = used.get(str(n), 0) + 1
+        batch = self.agent.collect(self.collector)
+        metrics = self.agent.update(batch) if batch.num_steps else None
         self.state.train_s += time.perf_counter() - wall0
         self.state.train_cpu_s += cpu_clock() - cpu0
         return batch, metrics

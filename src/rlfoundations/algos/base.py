@@ -47,6 +47,7 @@ from rlfoundations.settings import (
     ReinforceSettings,
     TrainSettings,
 )
+from rlfoundations.threads import ThreadChooser, learning
 
 SettingsT = TypeVar("SettingsT", bound=OnPolicySettings)
 
@@ -73,6 +74,8 @@ class Algorithm(Protocol):
     """Env transitions collected so far (autoreset steps excluded)."""
     episodes: int
     """Episodes finished so far."""
+    threads: ThreadChooser | None
+    """The trainer's thread chooser: the algorithm times its learning with it."""
 
     def collect(self, collector: Collector) -> Batch:
         """The next batch, in the algorithm's collection mode."""
@@ -199,6 +202,7 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         self.env_steps = 0
         self.episodes = 0
         self._used_before_batch = 0
+        self.threads: ThreadChooser | None = None
 
     # ------------------------------------------------------------ declared by subclasses
     def uses_critic(self) -> bool:
@@ -248,7 +252,9 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
         factor = left if self.s.anneal_lr else 1.0
         for group in self.optimizer.param_groups:
             group["lr"] = group["initial_lr"] * factor
-        return self.learn(batch, left) | {"lr": self.s.lr * factor}
+        with learning(self.threads):
+            metrics = self.learn(batch, left)
+        return metrics | {"lr": self.s.lr * factor}
 
     def scaled_rewards(self, batch: Batch) -> np.ndarray:
         """The rewards the advantages are computed on, (T, N): r / std(discounted return)

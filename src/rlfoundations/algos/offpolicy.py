@@ -41,6 +41,7 @@ from rlfoundations.qnets import OffPolicyActor
 from rlfoundations.replay import ReplayBuffer, buffer_bytes
 from rlfoundations.rollout import Batch, Collector, concat_time
 from rlfoundations.settings import OffPolicySettings, TrainSettings
+from rlfoundations.threads import ThreadChooser, learning
 
 SettingsT = TypeVar("SettingsT", bound=OffPolicySettings)
 
@@ -107,6 +108,7 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
         self.env_steps = 0
         self.episodes = 0
         self.grad_steps = 0
+        self.threads: ThreadChooser | None = None  # the trainer's, which times each round
         self._sums: dict[str, float] = {}
         self._count = 0
 
@@ -171,9 +173,10 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
             self.episodes += len(batch.episode_returns)
             batches.append(batch)
             if batch.num_steps and self.learning():  # not after an autoreset step alone
-                for _ in range(s.gradient_steps):
-                    self._add(self.learn_step(self.sample()))
-                    self.grad_steps += 1
+                with learning(self.threads):
+                    for _ in range(s.gradient_steps):
+                        self._add(self.learn_step(self.sample()))
+                        self.grad_steps += 1
         return concat_time(batches)
 
     def sample(self) -> dict[str, torch.Tensor]:
