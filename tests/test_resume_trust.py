@@ -88,6 +88,47 @@ def test_a_checkpoint_of_nan_weights_is_refused_and_the_model_kept(finished, tmp
 
 
 @pytest.mark.parametrize("edit, words", [
+    (lambda s: s["run"].update(colour="blue"), "unknown key 'colour' in the trainer's state"),
+    (lambda s: s["run"].pop("train_s"), "the trainer's state has no 'train_s'"),
+    (lambda s: s["run"].update(train_s="long"),
+     "in the trainer's state, train_s is 'long' (input should be a valid number)"),
+    (lambda s: s["run"].update(solved_at=[1, 2, 3]), "solved_at"),
+    (lambda s: s.update(run=[1, 2]), "the trainer's state is a JSON list, not an object"),
+])
+def test_a_run_state_of_other_keys_or_types_is_refused(finished, tmp_path, capsys, edit, words):
+    """The trainer's bookkeeping in a checkpoint: exactly RunState's fields, each of its type
+    (an unknown key was a TypeError from RunState.__init__, a missing one silently its
+    default)."""
+    run = copy_run(finished, tmp_path / "state")
+    edit_checkpoint(run, state_edit=edit)
+    before = {f.name: f.read_bytes() for f in run.iterdir()}
+    err = refused(run, words, capsys)
+    assert str(run / CHECKPOINT_FILE) in err
+    assert {f.name: f.read_bytes() for f in run.iterdir()} == before
+
+
+def test_a_checkpoint_tensor_of_another_dtype_is_refused(finished, tmp_path, capsys):
+    run = copy_run(finished, tmp_path / "dtype")
+    edit_checkpoint(run, tensor_edit=lambda t: t.update(
+        {"policy.net.0.weight": t["policy.net.0.weight"].double()}))
+    err = refused(run, "tensor policy.net.0.weight is float64, the policy's is float32", capsys)
+    assert str(run / CHECKPOINT_FILE) in err
+
+
+@pytest.mark.parametrize("content, words", [
+    (b"\xff\xfe\x00", "not UTF-8 text"),
+    (b"kind,env_steps,wall_s,episode,return,length\nepisode,x,0,1,1,1\n",
+     "line 2: env_steps is 'x', not a number"),
+])
+def test_a_garbage_progress_csv_is_refused_naming_it(finished, tmp_path, capsys, content, words):
+    run = copy_run(finished, tmp_path / "progress")
+    (run / "progress.csv").write_bytes(content)
+    err = refused(run, words, capsys)
+    assert str(run / "progress.csv") in err
+    assert (run / "progress.csv").read_bytes() == content
+
+
+@pytest.mark.parametrize("edit, words", [
     (lambda c: c.update(seed=7), "setting 'seed' is 7, but checkpoint.safetensors was "
                                  "written with 0"),
     (lambda c: c.update(lr=0.5), "setting 'lr' is 0.5"),

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 import torch
 
-from rlfoundations.runs import atomic_write, clean_json
+from rlfoundations.runs import atomic_write, clean_json, regular_file
 
 if TYPE_CHECKING:
     from rlfoundations.algos.base import Algorithm
@@ -73,18 +73,44 @@ def state_tensors(parts: Mapping[str, Stateful | None]) -> dict[str, torch.Tenso
 def load_state_tensors(parts: Mapping[str, Stateful | None],
                        tensors: Mapping[str, torch.Tensor]) -> None:
     """Load what :func:`state_tensors` wrote into ``parts``: each one its "<part>." keys,
-    the prefix taken off (a network gets tensors, strictly; a normalizer numpy arrays). A
-    part whose keys do not fit raises its own error (torch's RuntimeError, KeyError,
-    ValueError); the caller names the file."""
+    the prefix taken off (a network gets tensors, strictly; a normalizer numpy arrays).
+
+    A tensor of another dtype than the part's own is a ``TensorMismatch`` (a ValueError)
+    naming it: torch would cast an int32 or float64 tensor silently. A part whose keys or
+    shapes do not fit raises its own error (torch's RuntimeError, KeyError, ValueError).
+    The caller names the file."""
     for name, part in parts.items():
         if part is None:
             continue
         prefix = f"{name}."
         state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        _check_dtypes(name, state, part.state_dict())
         if isinstance(part, torch.nn.Module):
             part.load_state_dict(state, strict=True)
         else:
             part.load_state_dict({k: v.numpy() for k, v in state.items()})
+
+
+class TensorMismatch(ValueError):
+    """A stored tensor of another dtype than the part it loads into."""
+
+
+def _check_dtypes(name: str, state: Mapping[str, torch.Tensor], own: Mapping[str, Any]
+                  ) -> None:
+    """Refuse a tensor of ``state`` whose dtype is not that of the part's own entry of the
+    same key (torch's ``load_state_dict`` and numpy would cast it silently; shapes and keys
+    the loaders check themselves)."""
+    for key, value in state.items():
+        if key not in own:
+            continue
+        mine = own[key]
+        dtype = (mine.dtype if isinstance(mine, torch.Tensor)
+                 else torch.from_numpy(np.asarray(mine)).dtype)
+        if value.dtype != dtype:
+            raise TensorMismatch(
+                f"tensor {name}.{key} is {str(value.dtype).removeprefix('torch.')}, the "
+                f"{name}'s is {str(dtype).removeprefix('torch.')} (a model is loaded as "
+                "it was saved, never cast)")
 
 
 def save(path: str | Path, tensors: dict[str, torch.Tensor], state: dict[str, Any]) -> None:
@@ -99,9 +125,7 @@ def load(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """The tensors and the JSON state of a checkpoint written by :func:`save`."""
     from safetensors import safe_open
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: the run has no checkpoint to resume from")
+    path = regular_file(path, f"{path} not found: the run has no checkpoint to resume from")
     try:
         with safe_open(str(path), framework="pt") as f:
             tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - not a dict
@@ -157,6 +181,8 @@ def load_run(path: str | Path, agent: Algorithm, collector: Collector,
             if len(state["envs"]) != len(rng_states(collector.envs)):
                 raise ValueError(f"it was written for {len(state['envs'])} envs")
             agent.load_checkpoint(tensors, state["agent"])
+        except TensorMismatch as exc:
+            raise ValueError(f"{path}: {exc}") from None
         except (RuntimeError, KeyError, ValueError) as exc:
             raise ValueError(f"{path} does not match the settings in config.json "
                              f"({str(exc).splitlines()[0]})") from None
@@ -189,6 +215,9 @@ def check_counters(path: str | Path, run: Mapping[str, Any], progress_rows: Any,
     the trainer's env steps against the algorithm's, the episodes against the returns and
     the episode rows, the updates against the update rows, and the rows it covers against
     the rows the file holds."""
+    if not isinstance(run, Mapping):
+        raise ValueError(f"{path}: the trainer's state is a JSON {type(run).__name__}, not an "
+                         "object")
     env_steps, episodes = agent_counts
     updates = run.get("updates")
 

@@ -237,7 +237,13 @@ def load_policy(run_dir: str | Path, allow_import: Sequence[str] = ()) -> tuple[
             raise ValueError(f"{run_dir / MODEL_FILE}: config.json says normalize_obs, but the "
                              "model file holds no obs_norm statistics")
         norm = ObservationNormalizer(policy.obs_dim, config.get("clip_obs", 10.0))
-        load_state_tensors({"obs_norm": norm}, tensors)
+        try:
+            load_state_tensors({"obs_norm": norm}, tensors)
+        except KeyError as exc:
+            raise ValueError(f"{run_dir / MODEL_FILE}: no tensor obs_norm.{exc.args[0]}"
+                             ) from None
+        except ValueError as exc:  # another dtype or shape than the normalizer's
+            raise ValueError(f"{run_dir / MODEL_FILE}: {exc}") from None
         policy.obs_normalizer = norm.eval()
     if not all(bool(torch.isfinite(p).all()) for p in policy.parameters()):
         raise ValueError(f"{run_dir / MODEL_FILE}: the policy has non-finite weights (NaN or "

@@ -19,6 +19,7 @@ import io
 import json
 import math
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -46,6 +47,35 @@ def output_file(path: str | os.PathLike[str], option: str) -> Path:
         raise ValueError(f"{option} {path}: is a folder, not a file")
     if not path.parent.is_dir():
         raise ValueError(f"{option} {path}: the folder {path.parent} does not exist")
+    return path
+
+
+_KINDS = ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a directory"),
+          (stat.S_ISFIFO, "a FIFO (a named pipe)"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def file_kind(path: str | os.PathLike[str]) -> str | None:
+    """What ``path`` is, from ``os.stat`` (nothing is opened: opening a FIFO to read blocks
+    until someone writes to it): "a regular file", "a directory", "a FIFO (a named pipe)",
+    "a character device" (``/dev/null``), ...; None when nothing is there."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return None
+    return next((kind for test, kind in _KINDS if test(mode)), "not a regular file")
+
+
+def regular_file(path: str | os.PathLike[str], missing: str) -> Path:
+    """``path``, if it is a regular file to read: FileNotFoundError(``missing``) when nothing
+    is there, else ValueError "PATH: is a directory, not a regular file" (a FIFO, a
+    device, ...)."""
+    path = Path(path)
+    kind = file_kind(path)
+    if kind is None:
+        raise FileNotFoundError(missing)
+    if kind != "a regular file":
+        raise ValueError(f"{path}: is {kind}, not a regular file")
     return path
 
 
@@ -95,11 +125,14 @@ def write_json(path: str | Path, obj) -> None:
 
 
 def read_json(path: str | Path) -> dict:
+    """A JSON file of a run (config.json, summary.json); one line naming it when it is
+    missing, not a regular file, not UTF-8 or not JSON."""
     path = Path(path)
+    missing = f"{path} not found: is {path.parent} a run directory?"
     try:
-        return json.loads(path.read_bytes().decode("utf-8"))
+        return json.loads(regular_file(path, missing).read_bytes().decode("utf-8"))
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path} not found: is {path.parent} a run directory?") from None
+        raise FileNotFoundError(missing) from None
     except UnicodeDecodeError as exc:
         raise ValueError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
                          f"offset {exc.start})") from None
@@ -137,20 +170,47 @@ def _fmt(v):
     return v
 
 
+# The columns every progress.csv has (the trainer's episode columns); the others are the
+# algorithm's metrics and the evaluations', all numbers.
+PROGRESS_COLUMNS = ("kind", "env_steps", "wall_s", "episode", "return", "length")
+
+
 def read_progress(run_dir: str | Path, kind: str | None = None) -> list[dict]:
-    """The rows of a run's progress.csv (numbers parsed), optionally of one ``kind``."""
-    path = Path(run_dir) / "progress.csv"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: is {run_dir} a run directory?")
+    """The rows of a run's progress.csv (numbers parsed; an empty cell is NaN), optionally
+    of one ``kind``. A file that is not what a run writes (not UTF-8, not CSV, a column
+    missing, a row of another length, text where a number belongs) is one ValueError that
+    names it and the line."""
+    path = regular_file(Path(run_dir) / "progress.csv",
+                        f"{Path(run_dir) / 'progress.csv'} not found: is {run_dir} a run "
+                        "directory?")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
+                         f"offset {exc.start}); not a progress.csv that a run wrote") from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
     rows = []
-    with path.open(newline="") as f:
-        for row in csv.DictReader(f):
-            if kind is None or row.get("kind") == kind:
-                rows.append({k: _parse(v) for k, v in row.items()})
+    try:
+        header = reader.fieldnames or []
+        missing = [c for c in PROGRESS_COLUMNS if c not in header]
+        if missing:
+            raise ValueError(f"{path}: no column {missing[0]!r} in its header; not a "
+                             "progress.csv that a run wrote")
+        for row in reader:
+            if None in row or None in row.values():
+                raise ValueError(f"{path}, line {reader.line_num}: {len(header)} columns in "
+                                 "the header, another number in this row")
+            if kind is None or row["kind"] == kind:
+                rows.append({k: _parse(v, k, path, reader.line_num) for k, v in row.items()})
+    except csv.Error as exc:
+        raise ValueError(f"{path}, line {reader.line_num}: not CSV ({exc})") from None
     return rows
 
 
-def _parse(v: str):
+def _parse(v: str, column: str, path: Path, line: int):
+    """A cell of progress.csv: ``kind`` stays text, the rest are numbers (empty: NaN)."""
+    if column == "kind":
+        return v
     if v == "":
         return float("nan")
     try:
@@ -159,7 +219,8 @@ def _parse(v: str):
         try:
             return float(v)
         except ValueError:
-            return v
+            raise ValueError(f"{path}, line {line}: {column} is {v[:40]!r}, not a number"
+                             ) from None
 
 
 def save_modules(path: str | Path, parts: Mapping[str, Stateful | None]) -> None:
@@ -182,11 +243,9 @@ def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]
     tensor of the file (the normalizers' too)."""
     from safetensors.torch import load as st_load
 
-    from rlfoundations.checkpoint import load_state_tensors
+    from rlfoundations.checkpoint import TensorMismatch, load_state_tensors
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found")
+    path = regular_file(path, f"{path} not found")
     try:
         tensors = st_load(path.read_bytes())
     except Exception as exc:  # safetensors raises its own error type on a damaged file
@@ -194,6 +253,8 @@ def load_modules(path: str | Path, modules: dict[str, torch.nn.Module]
     for name, m in modules.items():
         try:
             load_state_tensors({name: m}, tensors)
+        except TensorMismatch as exc:  # a tensor of another dtype than the network's
+            raise ValueError(f"{path}: {exc}") from None
         except RuntimeError as exc:
             first = str(exc).strip().splitlines()
             raise ValueError(f"{path}: the {name} parameters do not match the network that "

@@ -39,8 +39,22 @@ Finite = Annotated[float, AllowInfNan(False)]
 Positive = Annotated[float, Gt(0), AllowInfNan(False)]
 NonNegative = Annotated[float, Ge(0), AllowInfNan(False)]
 Unit = Annotated[float, Interval(ge=0, le=1)]  # gamma, lambda: [0, 1]
-Count = Annotated[int, Ge(1)]
-NonNegativeInt = Annotated[int, Ge(0)]
+# Integers stop at what the code counts with: numpy's and torch's int64 (a budget, a size or a
+# counter above 2**63 - 1 would overflow there, or be accepted and never reached).
+MAX_COUNT = 2**63 - 1
+Count = Annotated[int, Ge(1), Le(MAX_COUNT)]
+NonNegativeInt = Annotated[int, Ge(0), Le(MAX_COUNT)]
+# Envs stepped as one batch (training's num_envs, evaluation's episodes: one env each). Most
+# envs are Python objects stepped one after another, each holding its own simulator: 4096 is
+# what GPU-batched simulators (Isaac Gym) run, far beyond what a CPU steps usefully, and
+# 100,000 of them take minutes to build before the first step.
+MAX_ENVS = 4096
+EnvCount = Annotated[int, Ge(1), Le(MAX_ENVS)]
+# log std of a Gaussian policy: sigma = exp(log_std) stays a normal float32 (exp(89)
+# overflows it, exp(-104) is 0); [-20, 2] is the range SAC clamps its log std to
+# (Haarnoja et al.'s code, Stable-Baselines3): sigma from 2e-9 to 7.4.
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+LogStd = Annotated[float, Interval(ge=LOG_STD_MIN, le=LOG_STD_MAX), AllowInfNan(False)]
 Seed = Annotated[int, Ge(0), Lt(2**31)]  # evaluation envs use seed + 10000
 SeedCount = Annotated[int, Ge(1), Le(10_000)]  # seeds of a sweep: one run directory each
 Layers = Annotated[tuple[Count, ...], MinLen(1)]
@@ -65,8 +79,8 @@ class TrainSettings:
     (default: the built-in preset for --env, if there is one)."""
     seed: Seed = 0
     """Seed of the networks, the action sampling and the envs (evaluation envs: seed + 10000)."""
-    num_envs: Count = 1
-    """Environments stepped together as one batch."""
+    num_envs: EnvCount = 1
+    """Environments stepped together as one batch (at most 4096)."""
     gamma: Unit = 0.99
     """Discount factor, in [0, 1]."""
     lr: Positive = 1e-3
@@ -83,8 +97,8 @@ class TrainSettings:
     """Hidden layer sizes of the policy (default: 64 64 for Discrete, 64 for Box)."""
     activation: Literal["relu", "tanh"] = "relu"
     """Hidden-layer activation (policy and value networks)."""
-    log_std_init: Finite = 0.0
-    """Initial log standard deviation of a Gaussian policy (exercise 3: 0)."""
+    log_std_init: LogStd = 0.0
+    """Initial log standard deviation of a Gaussian policy, in [-20, 2] (exercise 3: 0)."""
     ortho_init: bool = False
     """Orthogonal initialization (gains sqrt 2 hidden, 0.01 policy head, 1 value head; biases
     0), as Stable-Baselines3 and CleanRL; off: PyTorch's default initialization."""
@@ -110,8 +124,9 @@ class TrainSettings:
     """Clip scaled rewards to +-this."""
     eval_every: NonNegativeInt = 4096
     """Evaluate every this many env steps (0: only at the end)."""
-    eval_episodes: Count = 20
-    """Episodes per evaluation, deterministic policy, on separate seeded envs."""
+    eval_episodes: EnvCount = 20
+    """Episodes per evaluation, deterministic policy, on separate seeded envs (one env each,
+    at most 4096)."""
     target: Finite | None = None
     """Evaluation mean that counts as solved (default: the env's reward_threshold)."""
     stop_when_solved: bool = False
@@ -215,7 +230,7 @@ class A2CSettings(ActorCriticSettings):
 
     algo: ClassVar[str] = "a2c"
 
-    num_envs: Count = 8
+    num_envs: EnvCount = 8
     n_steps: Count = 5
     lr: Positive = 7e-4
     gae_lambda: Unit = 1.0
@@ -228,7 +243,7 @@ class PPOSettings(ActorCriticSettings):
 
     algo: ClassVar[str] = "ppo"
 
-    num_envs: Count = 8
+    num_envs: EnvCount = 8
     batch_size: Count = 256
     """Minibatch size (at most n_steps x num_envs)."""
     n_epochs: Count = 10

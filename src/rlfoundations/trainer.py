@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import shutil
 import signal
@@ -48,6 +49,7 @@ from rlfoundations.checkpoint import CHECKPOINT_FILE, RunRecord, Stateful
 from rlfoundations.envs import allow_import as allow_env_imports
 from rlfoundations.envs import check_env_id, check_trusted_env_id, make_env
 from rlfoundations.evaluate import Evaluator
+from rlfoundations.memory import check_training
 from rlfoundations.rollout import Batch, Collector
 from rlfoundations.runs import (
     MODEL_FILE,
@@ -137,12 +139,42 @@ class RunState:
         return RunRecord(run, returns, progress_rows, torch_rng)
 
     @classmethod
-    def from_record(cls, record: RunRecord) -> RunState:
-        run = dict(record.run)
-        for key in ("solved_at", "last_eval"):  # JSON gave lists, and None for NaN
-            if run[key] is not None:
-                run[key] = tuple(float("nan") if x is None else x for x in run[key])
-        return cls(**run, returns=list(record.returns))
+    def from_record(cls, record: RunRecord, where: str | Path = "the checkpoint") -> RunState:
+        """The state a checkpoint's ``record`` holds: every field of this class but the
+        returns (they are a tensor of their own) and no other key, each of its type
+        (pydantic, strictly: no "3" for a count, no true for a number); otherwise one
+        ValueError naming ``where`` (the checkpoint file) and the key."""
+        run = record.run
+        if not isinstance(run, dict):
+            raise ValueError(f"{where}: the trainer's state is a JSON {type(run).__name__}, "
+                             "not an object")
+        names = [f.name for f in dataclasses.fields(cls) if f.name != "returns"]
+        unknown = sorted(set(run) - set(names))
+        if unknown:
+            raise ValueError(f"{where}: unknown key {unknown[0]!r} in the trainer's state "
+                             f"(it holds {', '.join(names)})")
+        missing = [n for n in names if n not in run]
+        if missing:
+            raise ValueError(f"{where}: the trainer's state has no {missing[0]!r}")
+        run = dict(run)
+        for key in ("solved_at", "last_eval"):  # JSON gave None for NaN
+            if isinstance(run[key], list):
+                run[key] = [float("nan") if x is None else x for x in run[key]]
+        from pydantic import TypeAdapter, ValidationError
+
+        if cls not in _STATE_ADAPTERS:
+            _STATE_ADAPTERS[cls] = TypeAdapter(cls)
+        try:
+            text = json.dumps({**run, "returns": list(record.returns)})  # NaN as NaN
+            return _STATE_ADAPTERS[cls].validate_json(text, strict=True)
+        except (TypeError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
+            err = exc.errors()[0] if isinstance(exc, ValidationError) else None
+            what = (f"{'.'.join(map(str, err['loc']))} is {err.get('input')!r} "
+                    f"({err['msg'][:1].lower() + err['msg'][1:]})" if err else str(exc))
+            raise ValueError(f"{where}: in the trainer's state, {what}") from None
+
+
+_STATE_ADAPTERS: dict[type, Any] = {}
 
 
 class Trainer:
@@ -176,10 +208,16 @@ class Trainer:
         the checkpoint with ``resume``)."""
         settings = self.settings
         self.envs = make_env(settings.env, settings.num_envs, lean=settings.lean_env)
+        spec = check_env_id(settings.env)
+        try:  # before the networks and buffers are allocated: what cannot fit is refused
+            check_training(settings, self.envs.single_observation_space,
+                           self.envs.single_action_space, spec.max_episode_steps)
+        except ValueError:
+            self.envs.close()
+            raise
         rng = np.random.default_rng(settings.seed)
         self.agent: Algorithm = ALGORITHMS[settings.algo](
             settings, self.envs.single_observation_space, self.envs.single_action_space, rng)
-        spec = check_env_id(settings.env)
         self.collector = Collector(self.envs, self.agent.actor, settings.seed,
                                    spec.max_episode_steps or 100_000,
                                    transform=self.agent.obs_normalizer)
@@ -303,7 +341,7 @@ class Trainer:
                                   (self.agent.env_steps, self.agent.episodes), record.returns)
         try:
             torch.set_rng_state(record.torch_rng)
-            self.state = RunState.from_record(record)
+            self.state = RunState.from_record(record, where)
         except (TypeError, KeyError, RuntimeError) as exc:
             raise ValueError(f"{where}: the trainer's state is not what a checkpoint holds "
                              f"({str(exc).splitlines()[0]})") from None

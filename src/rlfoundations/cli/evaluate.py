@@ -10,7 +10,7 @@ from typing import Annotated
 import tyro
 from annotated_types import Ge, Le
 
-from rlfoundations.settings import Count, Seed, check
+from rlfoundations.settings import EnvCount, Seed, check
 
 Pixels = Annotated[int, Ge(16), Le(4096)]
 
@@ -21,8 +21,8 @@ class EvalSettings:
 
     run_dir: Annotated[str, tyro.conf.Positional]
     """The run directory written by `rlf train`."""
-    episodes: Count = 20
-    """Evaluation episodes."""
+    episodes: EnvCount = 20
+    """Evaluation episodes (one env each, at most 4096)."""
     seed: Seed = 12345
     """Seed of the evaluation envs."""
     gif: str | None = None

@@ -8,12 +8,12 @@ from typing import Annotated, Literal
 
 import numpy as np
 import tyro
-from annotated_types import Ge
+from annotated_types import Ge, Le
 from rich.console import Console
 from rich.table import Table
 
 from rlfoundations.runs import clean_json
-from rlfoundations.settings import Count, NonNegative, Seed, SeedCount, Unit, check
+from rlfoundations.settings import MAX_COUNT, Count, NonNegative, Seed, SeedCount, Unit, check
 
 
 def _fmt_summary(d: dict) -> str:
@@ -71,7 +71,7 @@ class ProbeSettings:
 
     env: str = "CartPole-v1"
     """Gymnasium environment id."""
-    episodes: Annotated[int, Ge(2)] = 128
+    episodes: Annotated[int, Ge(2), Le(MAX_COUNT)] = 128
     """Episodes sampled (one gradient per episode per estimator; >= 2 for a variance)."""
     seed: Seed = 0
     """Seed of the fresh policy and of the episodes."""

@@ -42,7 +42,8 @@ class SolveSettings:
     tol: float = 1e-6
     """stop when ||V - V*||_inf <= tol is guaranteed (gamma < 1; see docs/mdp.md)"""
     iterations: int | None = None
-    """run exactly K sweeps (value iteration, evaluate) or at most K policy improvements"""
+    """run exactly K sweeps (value iteration, evaluate) or at most K policy improvements
+    (K <= 2**63 - 1)"""
     show_trace: bool = False
     """print V_1 .. V_K (value iteration, iterative evaluation)"""
     json: bool = False
@@ -83,9 +84,21 @@ def _solve(s: SolveSettings):
 
     if s.tol < 0 or not math.isfinite(s.tol):
         raise ValueError(f"--tol must be a finite number >= 0, got {s.tol}")
+    from rlfoundations.settings import MAX_COUNT
+
     if s.iterations is not None and s.iterations < 0:
         raise ValueError(f"--iterations must be >= 0, got {s.iterations}")
+    if s.iterations is not None and s.iterations > MAX_COUNT:
+        raise ValueError(f"--iterations must be at most 2**63 - 1 (what numpy counts to), "
+                         f"got {s.iterations}")
     model = _load(s.mdp)
+    if s.show_trace and s.iterations is not None:
+        from rlfoundations.memory import check_fits
+
+        # V_0 .. V_K, (K + 1, S) float64, as a list and then as one array
+        check_fits(f"--show-trace of {s.iterations:,} sweeps on {model.S:,} states",
+                   (s.iterations + 1) * model.S * 8 * 2,
+                   "give fewer --iterations, or leave out --show-trace")
     if s.gamma is not None:
         model = model.with_gamma(s.gamma)
     if s.method == "value-iteration":

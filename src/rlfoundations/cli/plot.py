@@ -9,6 +9,8 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
+from rlfoundations.settings import Count, check
+
 
 @dataclass
 class PlotSettings:
@@ -16,8 +18,8 @@ class PlotSettings:
 
     run_dirs: Annotated[tuple[str, ...], tyro.conf.Positional]
     """Run directories written by `rlf train`."""
-    window: int = 50
-    """Moving-average window, in episodes."""
+    window: Count = 50
+    """Moving-average window, in episodes (>= 1)."""
     output: Annotated[str, tyro.conf.arg(aliases=["-o"])] = "curves.png"
     """Where to write the PNG."""
     x: Literal["env_steps", "episode", "wall_s"] = "env_steps"
@@ -28,7 +30,7 @@ def main(argv: list[str], prog: str) -> int:
     from rlfoundations.plots import overlay
     from rlfoundations.runs import output_file, read_json, read_progress
 
-    s = tyro.cli(PlotSettings, args=argv, prog=prog)
+    s = check(tyro.cli(PlotSettings, args=argv, prog=prog))
     output_file(s.output, "--output")
     if not s.run_dirs:
         raise ValueError("give at least one run directory")

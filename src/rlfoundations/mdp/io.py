@@ -309,9 +309,10 @@ def _array(value: Any, shape: tuple[int, ...], field: str, err: _Err, dtype=np.f
 
 def load_json(path: str | os.PathLike) -> TabularMDP:
     """Read an MDP from a JSON file (format in the module docstring)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such MDP file: {path}")
+    from rlfoundations.runs import regular_file
+
+    # a directory, /dev/null or a FIFO (which a read would block on) is named for what it is
+    path = regular_file(path, f"no such MDP file: {path}")
     size = path.stat().st_size
     if size > MAX_FILE_BYTES:
         raise ValueError(f"{path}: {size:,} bytes is more than this reads "
