@@ -61,6 +61,27 @@ def test_an_env_that_raises_in_training_is_one_line_and_the_run_is_kept(tmp_path
 
 
 # ------------------------------------------------------------ sizes and ranges of settings
+@pytest.fixture
+def no_algorithm(monkeypatch):
+    """No algorithm is ever built: a check that let a size through fails the test here
+    instead of allocating it (or training for 2**63 steps)."""
+    from rlfoundations import trainer
+
+    def never(*args, **kwargs):
+        raise AssertionError("the algorithm was built: its networks would be allocated")
+
+    for name in list(trainer.ALGORITHMS):
+        monkeypatch.setitem(trainer.ALGORITHMS, name, never)
+
+
+@pytest.fixture
+def machine_of_8_gib(monkeypatch, no_algorithm):
+    """This machine has 8 GiB available, whatever it has."""
+    from rlfoundations import memory
+
+    monkeypatch.setattr(memory, "available_bytes", lambda: 8 * 2**30)
+
+
 @pytest.mark.parametrize("argv, words", [
     (["--env", "Pendulum-v1", "--log-std-init", "1e308"],
      "'log_std_init': input should be less than or equal to 2"),
@@ -71,26 +92,12 @@ def test_an_env_that_raises_in_training_is_one_line_and_the_run_is_kept(tmp_path
      "'total_timesteps': input should be less than or equal to 9223372036854775807"),
     (["--checkpoint-every", str(2**63)], "'checkpoint_every'"),
 ])
-def test_a_setting_out_of_its_range_writes_nothing(tmp_path, capsys, argv, words):
+def test_a_setting_out_of_its_range_writes_nothing(tmp_path, capsys, no_algorithm, argv,
+                                                   words):
     run = tmp_path / "r"
     assert main(["train", "ppo", *argv, "--run-dir", str(run), "--quiet"]) == 2
     one_line(capsys, words)
     assert not run.exists()
-
-
-@pytest.fixture
-def machine_of_8_gib(monkeypatch):
-    """This machine has 8 GiB available, whatever it has; and no algorithm is ever built
-    (a check that let a size through must fail here, not allocate it)."""
-    from rlfoundations import memory, trainer
-
-    monkeypatch.setattr(memory, "available_bytes", lambda: 8 * 2**30)
-
-    def never(*args, **kwargs):
-        raise AssertionError("the algorithm was built: its networks would be allocated")
-
-    for name in list(trainer.ALGORITHMS):
-        monkeypatch.setitem(trainer.ALGORITHMS, name, never)
 
 
 @pytest.mark.parametrize("argv, part", [
@@ -154,10 +161,14 @@ def test_the_estimate_counts_the_parameters_the_algorithm_builds(algo, overrides
 
 
 def test_mdp_iterations_are_bounded_and_a_trace_is_estimated(capsys, monkeypatch):
+    from rlfoundations import mdp, memory
+
+    def never(*args, **kwargs):
+        raise AssertionError("the solver ran: it would sweep (and trace) that many times")
+
+    monkeypatch.setattr(mdp, "value_iteration", never)
     assert main(["mdp", "solve", "gridworld", "--iterations", "99999999999999999999"]) == 2
     one_line(capsys, "--iterations must be at most 2**63 - 1", "99999999999999999999")
-    from rlfoundations import memory
-
     monkeypatch.setattr(memory, "available_bytes", lambda: 2**30)
     assert main(["mdp", "solve", "gridworld", "--iterations", str(10**9), "--show-trace"]) == 2
     one_line(capsys, "--show-trace of 1,000,000,000 sweeps on 25 states needs about 373 GiB",
