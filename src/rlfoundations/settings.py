@@ -98,7 +98,8 @@ class TrainSettings:
     activation: Literal["relu", "tanh"] = "relu"
     """Hidden-layer activation (policy and value networks)."""
     log_std_init: LogStd = 0.0
-    """Initial log standard deviation of a Gaussian policy, in [-20, 2] (exercise 3: 0)."""
+    """Initial log standard deviation of a Gaussian policy, in [-20, 2]: sigma from 2e-9 to
+    7.4, the range SAC clamps its log std to, where exp stays a float32 (exercise 3: 0)."""
     ortho_init: bool = False
     """Orthogonal initialization (gains sqrt 2 hidden, 0.01 policy head, 1 value head; biases
     0), as Stable-Baselines3 and CleanRL; off: PyTorch's default initialization."""
