@@ -32,8 +32,7 @@ from torch import nn
 from rlfoundations.nn import ACTIVATIONS, LOG_2PI, CategoricalPolicy, mlp
 from rlfoundations.normalization import ObservationNormalizer
 from rlfoundations.reference import forced
-
-LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # Stable-Baselines3's bounds on SAC's log sigma
+from rlfoundations.settings import LOG_STD_MAX, LOG_STD_MIN  # SB3's bounds on log sigma
 
 
 class TwinQ(nn.Module):

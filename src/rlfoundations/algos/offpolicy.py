@@ -36,6 +36,7 @@ from torch import nn
 
 from rlfoundations.algos.base import adam, grad_norm
 from rlfoundations.checkpoint import load_state_tensors, state_tensors
+from rlfoundations.memory import check_fits
 from rlfoundations.normalization import ObservationNormalizer
 from rlfoundations.qnets import OffPolicyActor
 from rlfoundations.replay import ReplayBuffer, buffer_bytes
@@ -93,10 +94,9 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
         size = int(np.prod(action_space.shape or ()))
         action_shape: tuple[int, ...] = () if discrete else (size,)
         action_dtype = np.int64 if discrete else np.float32
-        from rlfoundations.memory import check_fits
-
         check_fits(f"a replay buffer of {s.buffer_size:,} transitions",
-                   buffer_bytes(s.buffer_size, self.obs_dim, action_shape, action_dtype))
+                   buffer_bytes(s.buffer_size, self.obs_dim, action_shape, action_dtype),
+                   "make buffer_size smaller")
         self.buffer = ReplayBuffer(s.buffer_size, self.obs_dim, action_shape, action_dtype,
                                    s.num_envs, s.gamma, s.n_step)
         self.obs_normalizer: ObservationNormalizer | None = None
