@@ -94,7 +94,8 @@ class TwinQ(nn.Module):
 def unit_box(action_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
     """(low, high) of a bounded Box, float32: what a = -1 and a = +1 map to."""
     if not (isinstance(action_space, gym.spaces.Box) and len(action_space.shape) == 1):
-        raise TypeError(f"this algorithm needs a flat Box action space, got {action_space}")
+        raise TypeError(f"SAC and TD3 need a flat Box action space, got {action_space}; for "
+                        "Discrete actions, train dqn")
     low, high = action_space.low.astype(np.float32), action_space.high.astype(np.float32)
     if not (np.isfinite(low).all() and np.isfinite(high).all()):
         raise ValueError(f"the action space {action_space} is unbounded: SAC and TD3 squash "
