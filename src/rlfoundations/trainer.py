@@ -10,7 +10,9 @@ progress bar, evaluation, Ctrl-C) lives here, once. ``Trainer.run`` reads as its
       _collect_and_update    the timed part: a batch and the update on it
       _log_episodes, _log_update, then _evaluate when one is due
       _checkpoint_or_flush   between batches, where a checkpoint may be written
-    _finish                the log, the model, the checkpoint, the summary, in that order
+    _finish                the summary (marked "saving"), the log, the model, the
+                           checkpoint, the summary again (complete), in that order
+    _plot                  learning_curve.png
 
 The run's torch thread count and global RNG are swapped in while it runs and the caller's
 put back after it (``Trainer._torch_globals``): ``train()`` called twice in a notebook
@@ -314,23 +316,30 @@ class Trainer:
     # ------------------------------------------------------------------ the loop
     def run(self) -> dict:
         """Train to the budget (or until solved with stop_when_solved, diverged or
-        interrupted), save, and return the summary. A trainer runs once."""
+        interrupted), save, and return the summary. A trainer runs once.
+
+        Ctrl-C (SIGINT; in the main thread, where Python delivers it): the first one stops
+        the training, or the plot, and the run saves what was done; one that comes while
+        the envs close or the files are written, and every later one, is held until
+        ``run`` returns (:class:`_CtrlC`), so that no number of them breaks the saving.
+        Any of them marks the summary ``"interrupted": true``."""
         if self._started:
             raise RuntimeError("a Trainer runs once: make a new one (or resume its run)")
         self._started = True
-        with self._torch_globals():
-            interrupted = self._train_and_close()
-            with _sigint_deferred() as hits:
-                summary = self._finish(interrupted)
-        if hits:
-            summary["interrupted"] = True
+        with _CtrlC() as ctrl_c:
+            with self._torch_globals():
+                interrupted = self._train_and_close(ctrl_c)
+                summary = self._finish(interrupted or ctrl_c.hits > 0)
             if self.run_dir:
-                write_json(self.run_dir / "summary.json", summary)
-        elif self.run_dir:
-            self._plot()
+                with ctrl_c.raising():
+                    self._plot()
+            if ctrl_c.hits and not summary.get("interrupted"):  # it came in the save or plot
+                summary["interrupted"] = True
+                if self.run_dir:
+                    write_json(self.run_dir / "summary.json", summary)
         return clean_json(summary)
 
-    def _train_and_close(self) -> bool:
+    def _train_and_close(self, ctrl_c: _CtrlC) -> bool:
         """The run directory opened, the batches, the envs closed after them; whether a
         Ctrl-C stopped them. An exception in training (an env or a loss that raises) saves
         what was done and is raised again."""
@@ -342,13 +351,13 @@ class Trainer:
         progress = _Progress(f"{self.algo_name} {self.settings.env}", self.agent.budget()[0],
                              quiet=self.settings.quiet)
         try:
-            self._train(progress)
+            with ctrl_c.raising():
+                self._train(progress)
         except KeyboardInterrupt:
             return True
         except Exception as exc:
             progress.close()
-            with _sigint_deferred():
-                self._finish(False, error=f"{type(exc).__name__}: {exc}")
+            self._finish(False, error=f"{type(exc).__name__}: {exc}")
             raise
         finally:
             progress.close()
@@ -501,8 +510,19 @@ class Trainer:
         }
 
     def _finish(self, interrupted: bool, error: str | None = None) -> dict:
-        """Save in the order that keeps the most: the log, the model, the checkpoint, then
-        the summary (the plot comes after, and may fail without losing any of them)."""
+        """Save what the run did; the summary.
+
+        The order: summary.json with ``"saving": true``, the log, the model, the checkpoint,
+        then summary.json again without the mark. The summary goes first because a run
+        must always end with one (the figures are all known before the model is written):
+        it is the smallest file, so the one most likely still to fit on a disk that is
+        filling up, and the one the user and a sweep read. Its mark says that the files
+        after it may be missing or older (a full disk, a kill in between): a sweep reruns
+        such a run, and ``resume`` continues it from its checkpoint. Reserving the space
+        for a summary written last was the alternative: the blocks a deleted file frees
+        are not at once free on a journaling or copy-on-write file system, so that would
+        not hold everywhere. An OSError names the file it failed on (``runs.atomic_write``).
+        The plot comes after (:meth:`_plot`), and may fail without losing any of them."""
         state = self.state
         summary = self._summary()
         if self.threads.note:
@@ -519,6 +539,7 @@ class Trainer:
                         "model_from_env_steps": state.checkpoint_at}
         if self.run_dir:
             summary["run_dir"] = str(self.run_dir)
+            write_json(self.run_dir / "summary.json", summary | {"saving": True})
             self.log.flush()
             save_modules(self.run_dir / MODEL_FILE, self._model())
             # a checkpoint only where the counters, the log and the RNGs agree: after a Ctrl-C
@@ -531,7 +552,8 @@ class Trainer:
         return summary
 
     def _plot(self) -> None:
-        """learning_curve.png; a failure here (a full disk, Ctrl-C) costs only the plot."""
+        """learning_curve.png; a failure here (a full disk, Ctrl-C) costs only the plot, and
+        a one-line warning says why."""
         if not self.state.returns:
             return
         try:
@@ -544,23 +566,51 @@ class Trainer:
             learning_curve(self.state.returns, self.run_dir / "learning_curve.png",
                            title=f"{self.algo_name} on {settings.env} (seed {settings.seed})",
                            target=self.target, evals=evals)
-        except (Exception, KeyboardInterrupt) as exc:
-            print(f"rlf: warning: learning_curve.png not written ({exc or type(exc).__name__})",
+        except KeyboardInterrupt:
+            print("rlf: warning: learning_curve.png not written (interrupted)",
                   file=sys.stderr)
+        except Exception as exc:
+            print(f"rlf: warning: learning_curve.png not written "
+                  f"({str(exc) or type(exc).__name__})", file=sys.stderr)
 
 
-@contextlib.contextmanager
-def _sigint_deferred():
-    """Hold Ctrl-C while the run's files are saved; the list says whether one came."""
-    hits: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield hits
-        return
-    old = signal.signal(signal.SIGINT, lambda *_: hits.append(1))
-    try:
-        yield hits
-    finally:
-        signal.signal(signal.SIGINT, old)
+class _CtrlC:
+    """The run's SIGINT handler, while :meth:`Trainer.run` runs (in the main thread only:
+    Python runs signal handlers there, and only there may one be set).
+
+    Every SIGINT is counted (``hits``). Only the first, and only inside :meth:`raising`
+    (the training, the plot), raises KeyboardInterrupt, from the handler itself, which
+    stops raising before it does, so no later one can land in the saving that follows.
+    The others are held: the run's old handler comes back when ``run`` returns."""
+
+    def __init__(self) -> None:
+        self.hits = 0
+        self._raise = False
+        self._old: Any = None
+
+    def __enter__(self) -> _CtrlC:
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+    def _handler(self, signum: int, frame: object) -> None:
+        self.hits += 1
+        if self._raise and self.hits == 1:
+            self._raise = False
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def raising(self) -> Iterator[None]:
+        """Inside: the first Ctrl-C raises KeyboardInterrupt."""
+        self._raise = True
+        try:
+            yield
+        finally:
+            self._raise = False
 
 
 TENSORBOARD_KEYS = {  # the names CleanRL's scripts log (Stable-Baselines3 users know them too)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import signal
 import sys
 from collections.abc import Callable, Iterator, Sequence
 
@@ -149,7 +150,20 @@ def _usage(prefix: tuple[str, ...] = ()) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = list(sys.argv[1:] if argv is None else argv)
+    if argv is not None:
+        return _main(list(argv))
+    # The program itself (rlf, python -m rlfoundations): a Ctrl-C that comes after the
+    # command has dealt with one (a run saving its files, then its report) must not kill
+    # the process by the signal while the interpreter shuts down (exit -2, not 130).
+    try:
+        code = _main(sys.argv[1:])
+    except KeyboardInterrupt:  # a second one while the first was being reported
+        code = 130
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the command is over: its code stands
+    return code
+
+
+def _main(args: list[str]) -> int:
     if not args or args[0] in ("-h", "--help"):
         print(_usage())
         return 0

@@ -12,6 +12,7 @@ import os
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import tyro
 
@@ -130,8 +131,9 @@ def _report(summary: dict, run_dir) -> int:
               "non-finite loss, gradient or parameter); the saved model is the last good "
               f"checkpoint, from env step {summary['model_from_env_steps']}", file=sys.stderr)
         return EXIT_DIVERGED
-    if run_dir is not None:
-        print(f"run written to {run_dir}/ (config.json, progress.csv, summary.json, "
-              "model.safetensors, checkpoint.safetensors, learning_curve.png)",
-              file=sys.stderr)
+    if run_dir is not None:  # the files that are there (a plot may have failed, say)
+        from rlfoundations.trainer import RUN_FILES
+
+        written = [name for name in RUN_FILES if (Path(run_dir) / name).is_file()]
+        print(f"run written to {run_dir}/ ({', '.join(written)})", file=sys.stderr)
     return 130 if summary.get("interrupted") else 0

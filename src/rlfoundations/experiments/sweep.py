@@ -9,7 +9,11 @@ What a sweep promises (docs/reliability.md lists the faults it is tested against
 * A trial that raises is recorded, not fatal: status ``"failed"``, the error in one line,
   the traceback in ``traceback.txt`` in its run directory; the other trials run. A worker
   process that dies (a segfault, the OOM killer) is restarted and its job retried, up to
-  ``MAX_TRIES`` times, then recorded as failed the same way.
+  ``MAX_TRIES`` times, then recorded as failed the same way. What a trial prints to stderr
+  (a plot it could not write) is kept in its result's ``warnings``, not printed among the
+  sweep's own lines.
+* An error of the sweep itself (sweep.json on a full disk) ends it at once, as one line:
+  the running jobs get SIGTERM, save what they did, and their workers exit quietly.
 * Resumable: a job whose run directory holds a complete summary.json is not run again, so a
   rerun retries only what failed or did not finish; ``sweep.json`` is rewritten
   (atomically) after every finished job.
@@ -23,6 +27,8 @@ What a sweep promises (docs/reliability.md lists the faults it is tested against
 
 from __future__ import annotations
 
+import contextlib
+import io
 import itertools
 import json
 import os
@@ -42,9 +48,14 @@ from rlfoundations.runs import atomic_write, write_json
 
 MAX_TRIES = 3  # runs of a job whose worker died, before it is recorded as failed
 GRACE_S = 60.0  # how long an interrupted sweep waits for its running jobs to save
+STOP_S = 15.0  # how long the workers get to exit at the end (a busy one saves first)
 POLL_S = 0.5  # the longest the sweep waits on its workers before it looks for a Ctrl-C
 TRACEBACK_FILE = "traceback.txt"
+MAX_WARNINGS = 20  # lines a trial printed to stderr, kept in its result
 RESERVED = ("seed", "run_dir", "quiet", "save")  # set by the sweep itself, per job
+# a summary.json with one of these is not a finished run ("saving": its last files may be
+# missing, e.g. on a full disk; see Trainer._finish)
+UNFINISHED = ("interrupted", "error", "saving")
 
 
 @dataclass
@@ -146,16 +157,18 @@ def _run_job(job: Job, run_dir: str | None = None) -> dict:
     # one torch thread a job (the sweep runs one per core) unless the sweep's settings say
     kwargs.setdefault("torch_threads", 1)
     folder = Path(where.run_dir)
+    printed = io.StringIO()
     try:
-        if (folder / CHECKPOINT_FILE).is_file() and (folder / "config.json").is_file():
-            env = str(job.settings.get("env", ""))
-            if ":" in env:  # the sweep's own settings name it: the user's, not the file's
-                from rlfoundations.envs import allow_import
+        with contextlib.redirect_stderr(printed):
+            if (folder / CHECKPOINT_FILE).is_file() and (folder / "config.json").is_file():
+                env = str(job.settings.get("env", ""))
+                if ":" in env:  # the sweep's own settings name it: the user's, not the file's
+                    from rlfoundations.envs import allow_import
 
-                allow_import([env.partition(":")[0]])
-            summary = resume(folder, quiet=True)
-        else:
-            summary = train(job.algo, **kwargs)
+                    allow_import([env.partition(":")[0]])
+                summary = resume(folder, quiet=True)
+            else:
+                summary = train(job.algo, **kwargs)
     except KeyboardInterrupt:
         return {"label": job.label, "seed": job.seed, "status": "interrupted",
                 "run_dir": where.run_dir}
@@ -163,6 +176,9 @@ def _run_job(job: Job, run_dir: str | None = None) -> dict:
         return _failed(where, f"{type(exc).__name__}: {exc}", traceback.format_exc())
     result = {"label": job.label, "seed": job.seed, **summary}
     result["status"] = status_of(result)
+    warnings = [line for line in printed.getvalue().splitlines() if line.strip()]
+    if warnings:  # e.g. "rlf: warning: learning_curve.png not written (...)"
+        result["warnings"] = warnings[:MAX_WARNINGS]
     return result
 
 
@@ -191,7 +207,7 @@ def _done(job: Job) -> dict | None:
         summary = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError, FileNotFoundError):
         return None
-    if not isinstance(summary, dict) or summary.get("interrupted") or summary.get("error"):
+    if not isinstance(summary, dict) or any(summary.get(k) for k in UNFINISHED):
         return None
     result = {"label": job.label, "seed": job.seed, **summary}
     result["status"] = status_of(result)
@@ -270,13 +286,21 @@ def _die_with_parent(parent: int) -> None:
 def _interrupt_once(signum, frame) -> None:
     """First SIGINT/SIGTERM: KeyboardInterrupt (the run saves); later ones are ignored, so
     a second Ctrl-C cannot break the saving."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _ignore_interrupts()
     raise KeyboardInterrupt
 
 
+def _ignore_interrupts() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def _worker_main(conn, parent: int) -> None:
-    """A worker process: jobs in through ``conn``, results out, until None or an interrupt."""
+    """A worker process: jobs in through ``conn``, results out, until None or an interrupt.
+
+    Once it leaves the loop the process is ending: SIGINT and SIGTERM are ignored from then
+    on, so that one arriving while the interpreter shuts down (the parent's stop, or its
+    death) cannot raise KeyboardInterrupt inside an atexit callback and print its traceback."""
     signal.signal(signal.SIGINT, _interrupt_once)
     signal.signal(signal.SIGTERM, _interrupt_once)
     try:
@@ -291,6 +315,8 @@ def _worker_main(conn, parent: int) -> None:
                 return
     except (KeyboardInterrupt, EOFError, OSError):
         return
+    finally:
+        _ignore_interrupts()
 
 
 class _Worker:
@@ -301,16 +327,25 @@ class _Worker:
         child.close()
         self.job: int | None = None
 
-    def stop(self, timeout: float) -> None:
-        if self.proc.is_alive() and self.job is None:
+    def ask_to_stop(self) -> None:
+        """An idle worker is told to exit; a busy one gets SIGTERM: it saves, then exits."""
+        if not self.proc.is_alive():
+            return
+        if self.job is None:
             try:
                 self.conn.send(None)
+                return
             except OSError:
                 pass
+        self.proc.terminate()
+
+    def stop(self, timeout: float) -> None:
+        self.ask_to_stop()
+        self.join(timeout)
+
+    def join(self, timeout: float) -> None:
+        """Wait up to ``timeout`` seconds for the worker to exit, then kill it."""
         self.proc.join(timeout)
-        if self.proc.is_alive():
-            self.proc.terminate()  # SIGTERM: the worker saves, then exits
-            self.proc.join(5.0)
         if self.proc.is_alive():
             self.proc.kill()
             self.proc.join()
@@ -352,9 +387,11 @@ class _LocalPool:
             # would sleep on in the poll until a job ended.
             for w in self.ready(timeout=POLL_S):
                 try:
-                    self.finish(w, w.conn.recv())
-                except (EOFError, OSError):
+                    result = w.conn.recv()
+                except (EOFError, OSError):  # it died: not an error of the sweep's own
                     self.retry(w)
+                    continue
+                self.finish(w, result)  # may raise: sweep.json on a full disk
 
     def hand_out(self) -> None:
         """Queued jobs to idle workers (new ones when none is idle), ``workers`` at a time."""
@@ -377,9 +414,9 @@ class _LocalPool:
 
     def finish(self, w: _Worker, result: dict) -> None:
         assert w.job is not None
-        self.record(w.job, result)
+        i, w.job = w.job, None  # idle from here, even if the record fails
+        self.record(i, result)
         self.bar.advance()
-        w.job = None
 
     def retry(self, w: _Worker) -> None:
         """``w`` died running its job: the job goes back to the front of the queue, or is
@@ -410,15 +447,23 @@ class _LocalPool:
             while self.busy() and time.monotonic() < deadline:
                 for w in self.ready(timeout=deadline - time.monotonic()):
                     try:
-                        self.finish(w, w.conn.recv())
+                        result = w.conn.recv()
                     except (EOFError, OSError):
                         w.job = None
+                        continue
+                    self.finish(w, result)
         finally:
             signal.signal(signal.SIGINT, old)
 
     def close(self) -> None:
+        """Every worker ends: idle ones are told to, busy ones (left by an error of the
+        sweep, or after the grace of a Ctrl-C) get SIGTERM, all at once; any still alive
+        after STOP_S seconds is killed."""
         for w in self.pool:
-            w.stop(10.0)
+            w.ask_to_stop()
+        deadline = time.monotonic() + STOP_S
+        for w in self.pool:
+            w.join(max(0.0, deadline - time.monotonic()))
 
 
 # ------------------------------------------------------------------------------- Ray
