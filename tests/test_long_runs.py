@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -270,3 +271,152 @@ def test_a_damaged_checkpoint_is_one_line(tmp_path, capsys):
     assert main(["train", "--resume", str(run)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not a readable checkpoint" in err
+
+
+# ------------------------------------------------------------ faults during the save
+def _main_thread_only():
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers run in the main thread only")
+
+
+def test_three_ctrl_c_50_ms_apart_exit_130_with_every_file_whole(tmp_path):
+    """The first stops the training, the others land in the save, the plot or the exit:
+    all are held, so the run is whole, exit 130 (a third one used to kill the process by
+    the signal, exit -2), and the last message names only files that are there."""
+    from tests.conftest import sigint_default
+
+    run = tmp_path / "r"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rlfoundations", "train", "reinforce", "--episodes", "100000",
+         "--eval-every", "0", "--eval-episodes", "2", "--run-dir", str(run), "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default)
+    try:
+        deadline = time.time() + 60
+        while not (run / "progress.csv").is_file() and time.time() < deadline:
+            time.sleep(0.1)
+        time.sleep(0.5)  # into the training
+        for _ in range(3):
+            proc.send_signal(signal.SIGINT)
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["interrupted"] is True and read_json(run / "summary.json") == summary
+    assert "not written ()" not in err and "Traceback" not in err
+    listed = err.strip().splitlines()[-1].split("(", 1)[1].rstrip(")").split(", ")
+    assert "summary.json" in listed and all((run / name).is_file() for name in listed)
+    load_policy(run)
+    assert len(read_progress(run, "episode")) == summary["episodes"]
+
+
+def test_a_ctrl_c_in_the_plot_is_named_and_exits_130(tmp_path, monkeypatch, capsys):
+    _main_thread_only()
+    import rlfoundations.plots as plots
+
+    def plot(*args, **kwargs):  # the Ctrl-C arrives while the plot is drawn
+        signal.raise_signal(signal.SIGINT)
+        time.sleep(1.0)  # (the handler raises before this ends)
+        raise AssertionError("the Ctrl-C did not stop the plot")
+
+    monkeypatch.setattr(plots, "learning_curve", plot)
+    run = tmp_path / "r"
+    assert main(["train", "reinforce", "--episodes", "3", "--eval-episodes", "2", "--quiet",
+                 "--run-dir", str(run)]) == 130
+    out, err = capsys.readouterr()
+    assert "rlf: warning: learning_curve.png not written (interrupted)" in err
+    assert "learning_curve.png" not in err.strip().splitlines()[-1]  # not listed as written
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["interrupted"] is True and read_json(run / "summary.json") == summary
+
+
+def test_a_ctrl_c_inside_the_save_leaves_whole_files_that_resume(tmp_path, monkeypatch):
+    """A first Ctrl-C stops the training; then one lands inside every write of the save
+    (between a file's write and its rename): held, the files all parse, and the run
+    resumes to its budget with every episode logged once."""
+    _main_thread_only()
+    import os
+
+    from rlfoundations import checkpoint
+
+    run = tmp_path / "r"
+    s = settings_for("reinforce", env="CartPole-v1", episodes=12, eval_every=0,
+                     eval_episodes=2, quiet=True, run_dir=str(run), checkpoint_every=2)
+    trainer = Trainer(s)
+    real_update, real_fsync, saving, hits = trainer.agent.update, os.fsync, [], []
+
+    def update(batch):
+        if trainer.state.updates == 5:
+            saving.append(1)
+            signal.raise_signal(signal.SIGINT)  # the first: stops the training
+        return real_update(batch)
+
+    def fsync(fd):
+        if saving:
+            hits.append(1)
+            signal.raise_signal(signal.SIGINT)  # inside atomic_write, before its rename
+        return real_fsync(fd)
+
+    trainer.agent.update = update
+    monkeypatch.setattr(os, "fsync", fsync)
+    summary = trainer.run()
+    monkeypatch.undo()
+    assert len(hits) >= 4  # summary, log, model, checkpoint, summary again
+    assert summary["interrupted"] is True and read_json(run / "summary.json") == summary
+    assert not any(p.name.endswith(".tmp") for p in run.iterdir())
+    load_policy(run)
+    checkpoint.load(run / CHECKPOINT_FILE)  # (the last one at a batch boundary: see above)
+    done = resume(run, quiet=True)
+    episodes = read_progress(run, "episode")
+    assert done["episodes"] == 12 and "interrupted" not in done
+    assert [r["episode"] for r in episodes] == list(range(1, 13))
+
+
+def test_a_full_disk_at_the_last_checkpoint_keeps_a_summary_and_names_the_file(
+        tmp_path, monkeypatch, capsys):
+    """The disk fills up with the model: the message names the checkpoint, and
+    summary.json (written first) is there with the run's figures, marked "saving", so a
+    sweep reruns the run; once there is space, a resume completes it."""
+    import errno
+    import os
+    import tempfile
+
+    real_mkstemp, real_fsync, full, temps = tempfile.mkstemp, os.fsync, [], {}
+
+    def mkstemp(*args, **kwargs):
+        fd, path = real_mkstemp(*args, **kwargs)
+        temps[fd] = Path(path).name
+        return fd, path
+
+    def fsync(fd):  # as write() on a full disk: ENOSPC, and no file named
+        name = temps.get(fd, "")
+        if full and name.startswith(f".{CHECKPOINT_FILE}."):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        if name.startswith(f".{MODEL_FILE}."):
+            full.append(1)  # the model fits; the checkpoint after it does not
+        return real_fsync(fd)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(os, "fsync", fsync)
+    run = tmp_path / "r"
+    code = main(["train", "reinforce", "--episodes", "3", "--eval-episodes", "2", "--quiet",
+                 "--run-dir", str(run)])
+    err = capsys.readouterr().err
+    monkeypatch.undo()
+    assert code == 2 and err.count("\n") == 1
+    assert f"No space left on device ({run / CHECKPOINT_FILE})" in err
+    summary = read_json(run / "summary.json")
+    assert summary["saving"] is True and summary["episodes"] == 3
+    load_policy(run)
+    from rlfoundations.experiments.sweep import Job, _done
+
+    job = Job("reinforce", {"episodes": 3, "eval_episodes": 2}, "default", 0, str(run))
+    config = read_json(run / "config.json")
+    monkeypatch.setattr(job, "as_kwargs", lambda: {k: config[k] for k in (
+        "episodes", "eval_episodes", "seed")})
+    assert _done(job) is None  # not a finished run: a sweep runs it again
+    done = resume(run, quiet=True)
+    assert "saving" not in done and read_json(run / "summary.json") == done
