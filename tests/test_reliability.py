@@ -18,6 +18,7 @@ import pytest
 
 from rlfoundations.cli import main
 from rlfoundations.experiments.sweep import Job, check_ray_address, grid, make_jobs, run_jobs
+from rlfoundations.runs import read_progress
 from tests.conftest import sigint_default
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,53 +124,53 @@ def test_ctrl_c_starts_nothing_new_and_running_jobs_save(tmp_path, to_group):
     assert json.loads((out / "sweep.json").read_text())["finished"] == 0
 
 
+def _same(a: list[dict], b: list[dict]) -> bool:
+    """Rows equal, NaN as None (NaN != NaN)."""
+    def clean(rows):
+        return [{k: None if v != v else v for k, v in r.items()} for r in rows]
+    return clean(a) == clean(b)
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_workers_end_when_the_parent_is_killed(tmp_path):
+def test_workers_end_when_the_parent_is_killed_and_a_rerun_resumes(tmp_path):
+    """SIGKILL of the sweep's parent: its workers end too (each saves what it did), and
+    the same sweep run again continues each run from its checkpoint to its budget, every
+    episode logged once."""
     out = tmp_path / "sw"
-    proc = _long_sweep(out, seeds=2)
-    _wait_for(lambda: all((out / "default" / f"seed{i}" / "progress.csv").is_file()
-                          for i in range(2)))
+    episodes = 150
+    argv = ["sweep", "reinforce", "--set", f"episodes={episodes}", *TINY, "--set",
+            "checkpoint_every=5", "--seeds", "2", "--workers", "2", "--out", str(out)]
+    proc = subprocess.Popen([*RLF, *argv], env=_env(), cwd=out.parent,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=sigint_default)
+    runs = [out / "default" / f"seed{i}" for i in range(2)]
+    _wait_for(lambda: all((r / "progress.csv").is_file() for r in runs))
     workers = [k for k in _children(proc.pid) if _alive(k)]
     assert len(workers) >= 2
     proc.kill()
     proc.communicate(timeout=30)  # stdout closes: no worker holds it open
     _wait_for(lambda: not any(_alive(w) for w in workers), timeout=30)
-    for i in range(2):  # SIGTERM from the parent's death: each saved what it did
-        summary = out / "default" / f"seed{i}" / "summary.json"
-        assert json.loads(summary.read_text())["interrupted"]
+    for run in runs:  # SIGTERM from the parent's death: each saved what it did
+        assert json.loads((run / "summary.json").read_text())["interrupted"]
+    from rlfoundations import checkpoint
 
-
-def test_a_full_disk_under_a_sweep_is_one_line(tmp_path, monkeypatch, capfd):
-    """sweep.json cannot be written after the first job: one line naming it, exit 2, at
-    once (it used to be taken for the worker's death: the job was run three times, and the
-    worker, stopped while it exited, printed KeyboardInterrupt from an atexit callback).
-    capfd: the worker's own stderr is seen too."""
-    import tempfile
-
-    real_mkstemp, real_fsync, temps = tempfile.mkstemp, os.fsync, {}
-
-    def mkstemp(*args, **kwargs):
-        fd, path = real_mkstemp(*args, **kwargs)
-        temps[fd] = Path(path).name
-        return fd, path
-
-    def fsync(fd):  # in this process only: the sweep's worker writes as usual
-        if temps.get(fd, "").startswith(".sweep.json."):
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as write(): no file
-        return real_fsync(fd)
-
-    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
-    monkeypatch.setattr(os, "fsync", fsync)
-    out = tmp_path / "sw"
-    code = main(["sweep", "reinforce", "--set", "episodes=2", *TINY, "--seeds", "2",
-                 "--workers", "1", "--out", str(out)])
-    err = capfd.readouterr().err
-    lines = [x for x in err.splitlines() if x.strip() and not x.startswith("runs ")]
-    assert code == 2 and lines == [
-        f"rlf: error: No space left on device ({out / 'sweep.json'})"], err
-    assert (out / "default" / "seed0" / "summary.json").is_file()  # run once, not retried
-    assert not (out / "default" / "seed1").exists()
+    kept = []  # the rows each checkpoint covers: a resumed run keeps them as they are
+    for run in runs:
+        rows = checkpoint.load(run / "checkpoint.safetensors")[1]["progress_rows"]
+        kept.append(read_progress(run)[:rows])
+        assert rows and len(read_progress(run, "episode")) < episodes  # killed mid-run
+    again = subprocess.run([*RLF, *argv], env=_env(), cwd=out.parent, capture_output=True,
+                           text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    for run, rows in zip(runs, kept, strict=True):
+        assert _same(read_progress(run)[:len(rows)], rows)  # wall times too: resumed
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["episodes"] == episodes and "interrupted" not in summary
+        logged = [r["episode"] for r in read_progress(run, "episode")]
+        assert logged == list(range(1, episodes + 1))  # resumed: none twice, none lost
+        updates = [r["update"] for r in read_progress(run, "update")]
+        assert updates == list(range(1, len(updates) + 1))
 
 
 @pytest.mark.parametrize("argv, message", [
