@@ -402,7 +402,13 @@ class _LocalPool:
             if not idle:
                 self.pool.append(w)
             w.job = self.queue.popleft()
-            w.conn.send(self.jobs[w.job])
+            try:
+                w.conn.send(self.jobs[w.job])
+            except OSError:  # it died between two jobs: the job waits for another worker
+                self.queue.appendleft(w.job)
+                w.job = None
+                self.pool.remove(w)
+                w.stop(0)
 
     def ready(self, timeout: float) -> list[_Worker]:
         """The busy workers that sent a result or died, waiting up to ``timeout`` seconds."""
