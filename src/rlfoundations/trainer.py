@@ -331,8 +331,7 @@ class Trainer:
                 interrupted = self._train_and_close(ctrl_c)
                 summary = self._finish(interrupted or ctrl_c.hits > 0)
             if self.run_dir:
-                with ctrl_c.raising():
-                    self._plot()
+                self._plot(ctrl_c)
             if ctrl_c.hits and not summary.get("interrupted"):  # it came in the save or plot
                 summary["interrupted"] = True
                 if self.run_dir:
@@ -551,21 +550,23 @@ class Trainer:
             self.tensorboard.close()
         return summary
 
-    def _plot(self) -> None:
-        """learning_curve.png; a failure here (a full disk, Ctrl-C) costs only the plot, and
-        a one-line warning says why."""
+    def _plot(self, ctrl_c: _CtrlC) -> None:
+        """learning_curve.png; a failure here (a full disk, a first Ctrl-C) costs only the
+        plot, and a one-line warning says why."""
         if not self.state.returns:
             return
         try:
-            from rlfoundations.plots import learning_curve
+            with ctrl_c.raising():  # inside the try: a Ctrl-C raised here is caught here
+                from rlfoundations.plots import learning_curve
 
-            assert self.run_dir is not None
-            evals = [(r["episode"], r["eval_mean"]) for r in self.log.rows
-                     if r["kind"] == "eval"]
-            settings = self.settings
-            learning_curve(self.state.returns, self.run_dir / "learning_curve.png",
-                           title=f"{self.algo_name} on {settings.env} (seed {settings.seed})",
-                           target=self.target, evals=evals)
+                assert self.run_dir is not None
+                evals = [(r["episode"], r["eval_mean"]) for r in self.log.rows
+                         if r["kind"] == "eval"]
+                settings = self.settings
+                learning_curve(self.state.returns, self.run_dir / "learning_curve.png",
+                               title=f"{self.algo_name} on {settings.env} "
+                                     f"(seed {settings.seed})",
+                               target=self.target, evals=evals)
         except KeyboardInterrupt:
             print("rlf: warning: learning_curve.png not written (interrupted)",
                   file=sys.stderr)
