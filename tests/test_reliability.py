@@ -173,6 +173,38 @@ def test_workers_end_when_the_parent_is_killed_and_a_rerun_resumes(tmp_path):
         assert updates == list(range(1, len(updates) + 1))
 
 
+def test_a_full_disk_under_a_sweep_is_one_line(tmp_path, monkeypatch, capfd):
+    """sweep.json cannot be written after the first job: one line naming it, exit 2, at
+    once (it used to be taken for the worker's death: the job was run three times, and the
+    worker, stopped while it exited, printed KeyboardInterrupt from an atexit callback).
+    capfd: the worker's own stderr is seen too."""
+    import tempfile
+
+    real_mkstemp, real_fsync, temps = tempfile.mkstemp, os.fsync, {}
+
+    def mkstemp(*args, **kwargs):
+        fd, path = real_mkstemp(*args, **kwargs)
+        temps[fd] = Path(path).name
+        return fd, path
+
+    def fsync(fd):  # in this process only: the sweep's worker writes as usual
+        if temps.get(fd, "").startswith(".sweep.json."):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as write(): no file
+        return real_fsync(fd)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(os, "fsync", fsync)
+    out = tmp_path / "sw"
+    code = main(["sweep", "reinforce", "--set", "episodes=2", *TINY, "--seeds", "2",
+                 "--workers", "1", "--out", str(out)])
+    err = capfd.readouterr().err
+    lines = [x for x in err.splitlines() if x.strip() and not x.startswith("runs ")]
+    assert code == 2 and lines == [
+        f"rlf: error: No space left on device ({out / 'sweep.json'})"], err
+    assert (out / "default" / "seed0" / "summary.json").is_file()  # run once, not retried
+    assert not (out / "default" / "seed1").exists()
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--grid", "lr=0.001,1e-3"], "--grid lr: 0.001 and 1e-3 are the same value"),
     (["--grid", "lr=0.001", "--grid", "lr=0.002"], "--grid lr is given twice"),

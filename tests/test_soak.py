@@ -65,11 +65,11 @@ class _Killer(threading.Thread):
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_sweep_of_200_trials_under_kills_and_failures_loses_nothing(tmp_path):
-    configs = [{"env": "CartPole-v1", "gamma": round(0.99 - k / 1000, 3)} for k in range(9)]
-    configs.append({"env": RAISING, "episodes": 100})  # one config in ten raises
+    configs = [{"env": "CartPole-v1", "gamma": round(0.99 - k / 1000, 3),
+                "episodes": EPISODES} for k in range(9)]
+    configs.append({"env": RAISING, "gamma": 0.99, "episodes": 100})  # one in ten raises
     jobs = make_jobs("reinforce", configs, range(SEEDS), tmp_path,
-                     common={"episodes": EPISODES, "eval_every": 0, "eval_episodes": 2,
-                             "checkpoint_every": 5})
+                     common={"eval_every": 0, "eval_episodes": 2, "checkpoint_every": 5})
     assert len(jobs) == TRIALS
     killer = _Killer(tmp_path)
     killer.start()
@@ -84,7 +84,7 @@ def test_a_sweep_of_200_trials_under_kills_and_failures_loses_nothing(tmp_path):
     assert len(results) == TRIALS
     assert len({(r["label"], r["seed"]) for r in results}) == TRIALS  # none twice
     failed = [r for r in results if r["status"] == "failed"]
-    assert {r["label"] for r in failed} == {f"env={RAISING},episodes=100"}
+    assert {r["label"] for r in failed} == {f"env={RAISING},gamma=0.99,episodes=100"}
     assert len(failed) == TRIALS // 10
     for r in failed:  # the trial's own error, with its traceback
         assert r["error"].startswith("RuntimeError: the simulator lost its state")
