@@ -307,7 +307,7 @@ def test_three_ctrl_c_50_ms_apart_exit_130_with_every_file_whole(tmp_path):
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["interrupted"] is True and read_json(run / "summary.json") == summary
     assert "not written ()" not in err and "Traceback" not in err
-    listed = err.strip().splitlines()[-1].split("(", 1)[1].rstrip(")").split(", ")
+    listed = err.strip().splitlines()[-1].rsplit("(", 1)[1].rstrip(")").split(", ")
     assert "summary.json" in listed and all((run / name).is_file() for name in listed)
     load_policy(run)
     assert len(read_progress(run, "episode")) == summary["episodes"]
