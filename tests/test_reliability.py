@@ -205,6 +205,25 @@ def test_a_full_disk_under_a_sweep_is_one_line(tmp_path, monkeypatch, capfd):
     assert not (out / "default" / "seed1").exists()
 
 
+def test_what_a_trial_prints_is_kept_in_its_result(tmp_path, monkeypatch, capsys):
+    """A trial's plot on a full disk: its warning goes to the result (sweep.json), not
+    among the sweep's own lines."""
+    import rlfoundations.plots as plots
+    from rlfoundations.experiments.sweep import _run_job
+
+    def full_disk(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "learning_curve.png")
+
+    monkeypatch.setattr(plots, "learning_curve", full_disk)
+    job = Job("reinforce", {"episodes": 2, "eval_episodes": 2}, "default", 0,
+              str(tmp_path / "r"))
+    result = _run_job(job)
+    assert result["status"] == "ok" and capsys.readouterr().err == ""
+    assert result["warnings"] == [
+        "rlf: warning: learning_curve.png not written ([Errno 28] No space left on device: "
+        "'learning_curve.png')"]
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--grid", "lr=0.001,1e-3"], "--grid lr: 0.001 and 1e-3 are the same value"),
     (["--grid", "lr=0.001", "--grid", "lr=0.002"], "--grid lr is given twice"),
