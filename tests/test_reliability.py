@@ -224,6 +224,38 @@ def test_what_a_trial_prints_is_kept_in_its_result(tmp_path, monkeypatch, capsys
         "'learning_curve.png')"]
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIGKILL, waitpid")
+def test_a_worker_that_dies_between_two_jobs_hands_its_job_on(tmp_path):
+    """A worker killed after it sent a result and before it gets the next job: the job goes
+    to a new worker (the send to the dead one used to end the sweep with BrokenPipeError).
+    The test reaps the dead worker itself, so the pool still takes it for alive, as it
+    does when the death falls between its look and its send."""
+    from rlfoundations.experiments import sweep
+
+    jobs = make_jobs("reinforce", [{}], range(2), tmp_path,
+                     common={"episodes": 2, "eval_every": 0, "eval_episodes": 2})
+    results: dict[int, dict] = {}
+
+    def record(i: int, result: dict) -> None:
+        results[i] = result
+        if len(results) == 1:  # its worker is idle now
+            pid = pool.pool[0].proc.pid
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+
+    class Bar:
+        def advance(self) -> None:
+            pass
+
+    pool = sweep._LocalPool(jobs, [0, 1], 1, record, Bar())
+    try:
+        pool.run()
+    finally:
+        pool.close()
+    assert [results[i]["status"] for i in (0, 1)] == ["ok", "ok"]
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--grid", "lr=0.001,1e-3"], "--grid lr: 0.001 and 1e-3 are the same value"),
     (["--grid", "lr=0.001", "--grid", "lr=0.002"], "--grid lr is given twice"),
