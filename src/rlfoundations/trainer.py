@@ -33,7 +33,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -153,6 +153,11 @@ class Trainer:
     :meth:`run` writes the run directory. Neither leaves torch's thread count or its global
     RNG changed: the run has its own, swapped in while it trains.
     """
+
+    # Called after every evaluation with (env_steps, evaluation mean); it may raise to stop
+    # the run, which then ends as a run stopped by that exception (its summary holds the
+    # error). The tuner's pruner does (rlfoundations.experiments.tune).
+    on_eval: Callable[[int, float], None] | None = None
 
     def __init__(self, settings: TrainSettings, resume: bool = False):
         self.settings = check(settings)
@@ -462,6 +467,8 @@ class Trainer:
         if (self.target is not None and state.last_eval[0] >= self.target
                 and state.solved_at is None):
             state.solved_at = (agent.env_steps, state.train_s)
+        if self.on_eval is not None:
+            self.on_eval(agent.env_steps, state.last_eval[0])
 
     def _finite(self, metrics: dict[str, float]) -> bool:
         """A non-finite loss, gradient norm or parameter means the run diverged."""

@@ -24,7 +24,7 @@ import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 
-from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, rlhf, td, train
+from rlfoundations.cli import demo, evaluate, experiment, mdp, plot, report, rlhf, td, train, tune
 from rlfoundations.settings import ALGORITHM_SETTINGS
 
 Command = Callable[[list[str], str], int]
@@ -45,6 +45,9 @@ COMMANDS: dict[tuple[str, ...], tuple[Command, str]] = {
     ("experiment", "gradient-variance"): (
         experiment.gradient_main, "measure the variance of policy-gradient estimators"),
     ("sweep",): (experiment.sweep_main, "a grid of settings x seeds, local or on Ray"),
+    ("tune",): (tune.main, "tune an algorithm's settings with Optuna; the best as a preset"),
+    ("report",): (report.main, "runs in rliable's terms: IQM, optimality gap, P(X > Y), "
+                               "performance profiles"),
     ("td",): (td.main, "tabular TD learning (SARSA, Q-learning, TD(lambda), ...) against "
                        "the exact answers"),
     ("rlhf",): (rlhf.main, "exercise 4: RLHF in miniature, end to end"),

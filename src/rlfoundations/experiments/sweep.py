@@ -36,7 +36,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from rlfoundations.runs import atomic_write, write_json
 
@@ -54,6 +54,9 @@ class Job:
     label: str
     seed: int
     run_dir: str = field(default="")
+    # called by the trainer after each evaluation (Trainer.on_eval); picklable, as a job
+    # travels to a worker process or a Ray task; the tuner's pruner
+    on_eval: Any = None
 
     def as_kwargs(self) -> dict:
         # overwrite: a job's run directory that holds no finished run is run again
@@ -136,9 +139,10 @@ def _run_job(job: Job, run_dir: str | None = None) -> dict:
 
     ``run_dir``: train there instead of ``job.run_dir`` (a Ray task's temporary folder)."""
     from rlfoundations.checkpoint import CHECKPOINT_FILE
-    from rlfoundations.trainer import resume, train
+    from rlfoundations.trainer import Trainer, resume, settings_for, train
 
-    where = Job(job.algo, job.settings, job.label, job.seed, run_dir or job.run_dir)
+    where = Job(job.algo, job.settings, job.label, job.seed, run_dir or job.run_dir,
+                job.on_eval)
     Path(where.run_dir, TRACEBACK_FILE).unlink(missing_ok=True)  # from a failed earlier try
     # _done() has checked that whatever is in the folder is this job's own unfinished run:
     # with a checkpoint it continues from there, else it starts over.
@@ -154,6 +158,10 @@ def _run_job(job: Job, run_dir: str | None = None) -> dict:
 
                 allow_import([env.partition(":")[0]])
             summary = resume(folder, quiet=True)
+        elif job.on_eval is not None:
+            trainer = Trainer(settings_for(job.algo, **kwargs))
+            trainer.on_eval = job.on_eval
+            summary = trainer.run()
         else:
             summary = train(job.algo, **kwargs)
     except KeyboardInterrupt:
@@ -201,10 +209,22 @@ def _done(job: Job) -> dict | None:
 Record = Callable[[int, dict], None]
 
 
+class JobSource(Protocol):
+    """Jobs made while the others run (the tuner's trials): ``more()`` is asked whenever a
+    worker is free and the queue is empty (an empty list: none now), ``done`` gets every
+    finished job's result; the run ends when nothing runs and ``more()`` has none."""
+
+    def more(self) -> list[Job]: ...
+
+    def done(self, job: Job, result: dict) -> None: ...
+
+
 def run_jobs(jobs: list[Job], out: str | Path, workers: int | None = None,
              backend: str = "local", progress: bool = True,
-             ray_address: str | None = None) -> list[dict]:
-    """Run ``jobs`` (skipping finished ones); their results, in job order.
+             ray_address: str | None = None, source: JobSource | None = None,
+             total: int | None = None) -> list[dict]:
+    """Run ``jobs`` (skipping finished ones), then those ``source`` makes; their results, in
+    job order (``total``: the number of jobs the progress bar expects).
 
     Each result has ``status``: ok, diverged (a finished run whose loss went non-finite),
     failed (``error``; the traceback in the run dir) or interrupted. Ctrl-C raises
@@ -228,18 +248,20 @@ def run_jobs(jobs: list[Job], out: str | Path, workers: int | None = None,
 
     def record(i: int, result: dict) -> None:
         results[i] = result
+        if source is not None:
+            source.done(jobs[i], result)
         finished = [r for r in results.values() if status_of(r) in ("ok", "diverged")]
         write_json(out / "sweep.json", {
             "jobs": len(jobs), "finished": len(finished),
             "failed": sum(status_of(r) == "failed" for r in results.values()),
             "results": [results[k] for k in sorted(results)]})
 
-    bar = _bar(len(jobs), len(results), progress)
+    bar = _bar(total or len(jobs), len(results), progress)
     try:
         if backend == "ray":
-            _run_ray(jobs, todo, workers, record, bar, ray_address)
+            _run_ray(jobs, todo, workers, record, bar, ray_address, source)
         else:
-            _run_local(jobs, todo, workers, record, bar)
+            _run_local(jobs, todo, workers, record, bar, source)
     finally:
         bar.close()
     return [results[i] for i in sorted(results)]
@@ -317,8 +339,9 @@ class _Worker:
         self.conn.close()
 
 
-def _run_local(jobs: list[Job], todo: list[int], workers: int, record: Record, bar) -> None:
-    pool = _LocalPool(jobs, todo, workers, record, bar)
+def _run_local(jobs: list[Job], todo: list[int], workers: int, record: Record, bar,
+               source: JobSource | None = None) -> None:
+    pool = _LocalPool(jobs, todo, workers, record, bar, source)
     try:
         pool.run()
     except KeyboardInterrupt:
@@ -333,18 +356,20 @@ class _LocalPool:
     retry the job of a worker that died (up to ``MAX_TRIES`` runs), drain on Ctrl-C."""
 
     def __init__(self, jobs: list[Job], todo: list[int], workers: int, record: Record,
-                 bar) -> None:
+                 bar, source: JobSource | None = None) -> None:
         import multiprocessing as mp
 
         self.ctx = mp.get_context("spawn")  # spawn, not fork: torch and forked threads do not mix
         self.jobs, self.workers, self.record, self.bar = jobs, workers, record, bar
         self.queue, self.tries = deque(todo), dict.fromkeys(todo, 0)
         self.pool: list[_Worker] = []
+        self.source = source
 
     def busy(self) -> list[_Worker]:
         return [w for w in self.pool if w.job is not None]
 
     def run(self) -> None:
+        self.hand_out()
         while self.queue or self.busy():
             self.hand_out()
             # A timeout, so that a Ctrl-C is seen even when the kernel hands the SIGINT to
@@ -359,7 +384,11 @@ class _LocalPool:
     def hand_out(self) -> None:
         """Queued jobs to idle workers (new ones when none is idle), ``workers`` at a time."""
         self.pool[:] = [w for w in self.pool if w.proc.is_alive() or w.job is not None]
-        while self.queue and len(self.busy()) < self.workers:
+        while len(self.busy()) < self.workers:
+            if not self.queue and self.source is not None:
+                self.queue.extend(_add(self.jobs, self.source.more(), self.tries))
+            if not self.queue:
+                break
             idle = [w for w in self.pool if w.job is None]
             w = idle[0] if idle else _Worker(self.ctx)
             if not idle:
@@ -421,6 +450,14 @@ class _LocalPool:
             w.stop(10.0)
 
 
+def _add(jobs: list[Job], new: list[Job], tries: dict[int, int]) -> list[int]:
+    """Append ``new`` to ``jobs``; their indices."""
+    jobs.extend(new)
+    added = list(range(len(jobs) - len(new), len(jobs)))
+    tries.update(dict.fromkeys(added, 0))
+    return added
+
+
 # ------------------------------------------------------------------------------- Ray
 def _run_remote(job: Job) -> dict:
     """A Ray task: train into a temporary folder of this node, send the files back."""
@@ -479,7 +516,7 @@ def check_ray_address(address: str, timeout: float = 5.0) -> None:
 
 
 def _run_ray(jobs: list[Job], todo: list[int], workers: int, record: Record, bar,
-             address: str | None) -> None:
+             address: str | None, source: JobSource | None = None) -> None:
     try:
         import ray
     except ImportError:
@@ -501,6 +538,15 @@ def _run_ray(jobs: list[Job], todo: list[int], workers: int, record: Record, bar
         # max_retries: Ray reruns a task whose worker died; after that it is a failure
         remote = ray.remote(num_cpus=1, max_retries=MAX_TRIES - 1)(_run_remote)
         pending = {remote.remote(jobs[i]): i for i in todo}
+
+        def top_up() -> None:  # a source's jobs, one worker's worth at a time
+            while source is not None and len(pending) < workers:
+                new = _add(jobs, source.more(), {})
+                if not new:
+                    return
+                pending.update({remote.remote(jobs[i]): i for i in new})
+
+        top_up()
         try:
             while pending:
                 # a timeout for the same reason as the local loop's (Ray's threads)
@@ -515,6 +561,7 @@ def _run_ray(jobs: list[Job], todo: list[int], workers: int, record: Record, bar
                                          f"{text[0] if text else ''}", str(exc))
                     record(i, result)
                     bar.advance()
+                top_up()
         except KeyboardInterrupt:
             for ref in pending:  # no new job starts; running ones get KeyboardInterrupt
                 ray.cancel(ref)
