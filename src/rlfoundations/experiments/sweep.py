@@ -371,7 +371,6 @@ class _LocalPool:
     def run(self) -> None:
         self.hand_out()
         while self.queue or self.busy():
-            self.hand_out()
             # A timeout, so that a Ctrl-C is seen even when the kernel hands the SIGINT to
             # another thread (rich's, torch's): Python then only flags the main thread, which
             # would sleep on in the poll until a job ended.
@@ -380,6 +379,7 @@ class _LocalPool:
                     self.finish(w, w.conn.recv())
                 except (EOFError, OSError):
                     self.retry(w)
+            self.hand_out()
 
     def hand_out(self) -> None:
         """Queued jobs to idle workers (new ones when none is idle), ``workers`` at a time."""

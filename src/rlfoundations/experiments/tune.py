@@ -49,6 +49,7 @@ import dataclasses
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -553,8 +554,12 @@ class Tuner:
         import optuna
 
         try:
-            return {k: float(v) for k, v in
-                    optuna.importance.get_param_importances(self.study).items()}
+            with warnings.catch_warnings():  # "too few trials": an empty answer says it
+                warnings.simplefilter("ignore")
+                if len(self.study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))) < 2:
+                    return {}
+                return {k: float(v) for k, v in
+                        optuna.importance.get_param_importances(self.study).items()}
         except (ValueError, RuntimeError, ZeroDivisionError):  # too few complete trials
             return {}
 

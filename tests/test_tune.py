@@ -1,0 +1,183 @@
+"""rlf tune: bad input is one line; the pruner stops a run at the evaluation it says so; a
+tune killed with SIGKILL continues the same study, repeats no finished trial and reruns the
+one it lost; the best trial is a preset rlf train accepts; on a real Ray cluster."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+optuna = pytest.importorskip("optuna")
+
+from rlfoundations.cli import main  # noqa: E402
+from rlfoundations.experiments.tune import (  # noqa: E402
+    STUDY_NAME,
+    Reporter,
+    TuneSettings,
+    load_space,
+    tune,
+)
+
+try:  # a real local Ray cluster, as the sweep's test starts one
+    from tests.test_ray_cluster import cluster  # noqa: F401
+except pytest.skip.Exception:  # no Ray
+    cluster = None
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _one_line(capsys, argv: list[str]) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_bad_input_is_one_line_and_starts_nothing(tmp_path, capsys):
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps({"lr": {"low": 1e-4, "high": 1e-2}, "learning_rat": {
+        "choices": [1, 2]}}))
+    out = tmp_path / "t"
+    err = _one_line(capsys, ["tune", "ppo", "--space", str(space), "--out", str(out)])
+    assert "unknown parameter 'learning_rat'" in err and "lr" in err
+    space.write_text(json.dumps({"n_epochs": {"choices": [5, 0]}}))
+    assert "n_epochs" in _one_line(capsys, ["tune", "ppo", "--space", str(space), "--out",
+                                            str(out)])
+    space.write_text(json.dumps({"seed": {"choices": [1, 2]}}))
+    assert "set by the tuner" in _one_line(capsys, ["tune", "ppo", "--space", str(space)])
+    err = _one_line(capsys, ["tune", "ppo", "--budget", "1000", "--eval-every", "4096",
+                             "--out", str(out)])
+    assert "--budget 1000 is too small" in err
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    err = _one_line(capsys, ["tune", "ppo", "--backend", "ray", "--ray-address",
+                             f"127.0.0.1:{port}", "--out", str(out)])
+    assert "no Ray cluster" in err
+    assert not out.exists()  # nothing was started or written
+
+
+def test_builtin_spaces_are_valid():
+    for algo in ("reinforce", "a2c", "ppo"):
+        assert load_space(algo, None)
+
+
+def test_the_pruner_stops_the_run_at_that_evaluation(tmp_path):
+    """Five finished trials whose evaluations were all 500: a run evaluating far below their
+    median is pruned at its first evaluation after the warm-up, and stops training there."""
+    from rlfoundations.trainer import Trainer, settings_for
+
+    db = tmp_path / "study.db"
+    study = optuna.create_study(study_name=STUDY_NAME, storage=f"sqlite:///{db}",
+                                direction="maximize")
+    for _ in range(5):
+        study.add_trial(optuna.trial.create_trial(
+            value=500.0, intermediate_values={k: 500.0 for k in range(1, 9)}))
+    trial = study.ask()
+    reporter = Reporter(str(db), trial._trial_id, "median", evaluations=8, eval_every=256,
+                        seed=0, watch=True)
+    trainer = Trainer(settings_for("ppo", env="CartPole-v1", total_timesteps=2048,
+                                   num_envs=2, n_steps=64, batch_size=64, n_epochs=1,
+                                   eval_every=256, eval_episodes=1, quiet=True,
+                                   run_dir=str(tmp_path / "run")))
+    trainer.on_eval = reporter
+    with pytest.raises(optuna.TrialPruned):
+        trainer.run()
+    # the median pruner waits a third of the evaluations (steps 0, 1): pruned at step 2
+    assert reporter.last_step == 2
+    assert trainer.state.env_steps < 2048
+    assert sorted(study.trials[-1].intermediate_values) == [1, 2]
+
+
+def _rlf(args: list[str], cwd: Path) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    return subprocess.Popen([sys.executable, "-m", "rlfoundations", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _rows(out: Path) -> list[dict]:
+    try:
+        with (out / "trials.csv").open() as f:
+            return list(csv.DictReader(f))
+    except FileNotFoundError:
+        return []
+
+
+TUNE = ["tune", "ppo", "--env", "CartPole-v1", "--trials", "2", "--budget", "2048",
+        "--eval-every", "512", "--last", "2", "--eval-episodes", "1", "--workers", "1",
+        "--pruner", "none", "--set", "num_envs=2", "--set", "n_steps=64", "--set",
+        "batch_size=64", "--set", "n_epochs=1", "--quiet", "--out", "t"]
+
+
+def test_a_killed_tune_resumes_with_no_lost_and_no_repeated_trial(tmp_path):
+    (tmp_path / "space.json").write_text(json.dumps({"lr": {"low": 1e-4, "high": 1e-2,
+                                                            "log": True}}))
+    args = [*TUNE, "--space", "space.json"]
+    out = tmp_path / "t"
+    first = _rlf(args, tmp_path)
+    try:  # killed while the second trial trains, the first one finished
+        end = time.monotonic() + 120
+        while not ([r for r in _rows(out) if r["state"] == "complete"]
+                   and (out / "trial0001" / "seed0" / "progress.csv").is_file()):
+            assert first.poll() is None, first.communicate()
+            assert time.monotonic() < end, "the first trial did not finish"
+            time.sleep(0.05)
+        first.send_signal(signal.SIGKILL)
+    finally:
+        first.wait(30)
+    done = out / "trial0000" / "seed0" / "summary.json"
+    stamp = done.stat().st_mtime_ns
+    again = _rlf(args, tmp_path)
+    stdout, stderr = again.communicate(timeout=180)
+    assert again.returncode == 0, stderr
+    assert done.stat().st_mtime_ns == stamp  # the finished trial was not run again
+    study = optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{out / 'study.db'}")
+    states = [t.state.name for t in study.trials]
+    assert states == ["COMPLETE", "FAIL", "COMPLETE"]
+    lost = study.trials[1]
+    assert lost.user_attrs["interrupted"]
+    rerun = [t for t in study.trials if t.user_attrs.get("rerun_of") == 1]
+    assert len(rerun) == 1 and rerun[0].params == lost.params  # trained again, same settings
+    rows = _rows(out)
+    assert [r["state"] for r in rows] == ["complete", "interrupted", "complete"]
+    # the best trial is a preset that rlf train takes
+    from rlfoundations.trainer import settings_for
+
+    best = json.loads((out / "best.json").read_text())
+    best_trial = max((t for t in study.trials if t.value is not None), key=lambda t: t.value)
+    assert best["lr"] == best_trial.params["lr"] and best["total_timesteps"] == 2048
+    settings = settings_for("ppo", env="CartPole-v1", preset=str(out / "best.json"))
+    assert settings.lr == best["lr"] and settings.n_steps == 64
+    assert (out / "history.png").stat().st_size > 0
+    summary = json.loads((out / "tune.json").read_text())
+    assert summary["recovered"] == 1 and summary["best_trial"] == best_trial.number
+    assert "best: trial" in stdout
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(cluster is None, reason="needs Ray")
+def test_tune_on_a_ray_cluster(cluster, tmp_path):  # noqa: F811
+    """Against a real local Ray cluster started from another folder: every trial's run
+    lands under the driver's --out."""
+    head, address = cluster
+    driver = tmp_path / "B"
+    driver.mkdir()
+    s = TuneSettings(algo="ppo", env="CartPole-v1", trials=2, budget=1024, eval_every=512,
+                     last=1, eval_episodes=2, pruner="none", workers=2, backend="ray",
+                     ray_address=address, out=str(driver / "t"),
+                     set={"num_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1})
+    summary = tune(s)
+    assert summary["states"] == {"complete": 2}
+    runs = sorted((driver / "t").rglob("summary.json"))
+    assert len(runs) == 2 and not list(head.rglob("summary.json"))
+    assert (driver / "t" / "best.json").is_file()
