@@ -77,9 +77,11 @@ def test_the_pruner_stops_the_run_at_that_evaluation(tmp_path):
     median is pruned at its first evaluation after the warm-up, and stops training there."""
     from rlfoundations.trainer import Trainer, settings_for
 
+    from rlfoundations.experiments.tune import _storage, _url
+
     db = tmp_path / "study.db"
-    study = optuna.create_study(study_name=STUDY_NAME, storage=f"sqlite:///{db}",
-                                direction="maximize")
+    study = optuna.create_study(study_name=STUDY_NAME, storage=_storage(_url(db)),
+                                direction="maximize")  # the reporter's, opened once
     for _ in range(5):
         study.add_trial(optuna.trial.create_trial(
             value=500.0, intermediate_values={k: 500.0 for k in range(1, 9)}))
@@ -177,7 +179,7 @@ def test_tune_on_a_ray_cluster(cluster, tmp_path):  # noqa: F811
                      ray_address=address, out=str(driver / "t"),
                      set={"num_envs": 2, "n_steps": 64, "batch_size": 64, "n_epochs": 1})
     summary = tune(s)
-    assert summary["states"] == {"complete": 2}
+    assert summary["states"] == {"complete": 2}, (driver / "t" / "trials.csv").read_text()
     runs = sorted((driver / "t").rglob("summary.json"))
     assert len(runs) == 2 and not list(head.rglob("summary.json"))
     assert (driver / "t" / "best.json").is_file()

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
 import tyro
+from annotated_types import Gt
 
 from rlfoundations.settings import Count, Seed, check
 
@@ -43,7 +44,8 @@ class TuneArgs:
     """Search space, a JSON file {"lr": {"low": 1e-5, "high": 1e-2, "log": true},
     "n_epochs": {"choices": [5, 10]}} (default: the algorithm's built-in one)."""
     set: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
-    """A fixed setting KEY=VALUE for every run (repeatable); values are JSON or text."""
+    """A fixed setting KEY=VALUE for every run (repeatable; a parameter of the search space
+    so fixed is not searched); values are JSON or text."""
     preset: str | None = None
     """The preset the trials start from (default: the built-in one for --env)."""
     workers: Count = 2
@@ -56,6 +58,8 @@ class TuneArgs:
     """Output folder: study.db, trials.csv, best.json, ... (default: tunes/ALGO-ENV)."""
     seed: Seed = 0
     """Seed of the sampler."""
+    timeout: Annotated[float, Gt(0)] | None = None
+    """Seconds after which no new trial starts (the running ones finish)."""
     quiet: bool = False
     """No progress bar."""
 

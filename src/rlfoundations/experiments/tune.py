@@ -97,6 +97,7 @@ class TuneSettings:
     ray_address: str | None = None
     out: str | None = None  # default: tunes/ALGO-ENV
     seed: Seed = 0  # the sampler's
+    timeout: float | None = None  # seconds: no new trial starts after them
 
 
 # ------------------------------------------------------------------ search spaces
@@ -343,6 +344,7 @@ class Tuner:
         self.study.sampler = make_sampler(s.sampler, s.seed + done)  # no replayed samples
         self.pending: dict[int, dict] = {}  # trial number -> its trial, jobs and results
         self.tuner_s = 0.0
+        self.started = time.perf_counter()
 
     def _fixed(self) -> tuple[dict, dict]:
         """The ``--set`` values, and every run's settings besides the searched ones: the
@@ -351,10 +353,11 @@ class Tuner:
         bad = sorted(set(s.set) & set(RESERVED + ("env", "preset")))
         if bad:
             raise ValueError(f"--set {bad[0]}: set by the tuner for every run")
-        both = sorted(set(s.set) & set(self.space))
-        if both:
-            raise ValueError(f"--set {both[0]}: it is also a parameter of the search space; "
-                             "give it once")
+        # a --set value fixes that parameter: it leaves the search space
+        self.space = {k: v for k, v in self.space.items() if k not in s.set}
+        if not self.space:
+            raise ValueError("--set fixes every parameter of the search space: nothing left "
+                             "to tune")
         validate(cls, s.set, "--set", cross=False)
         preset = load_preset(cls, s.env, s.preset)
         base = {**{f.name: getattr(cls(), f.name) for f in dataclasses.fields(cls)},
@@ -442,7 +445,9 @@ class Tuner:
         t0 = time.perf_counter()
         try:
             running = sum(not e["told"] for e in self.pending.values())
-            if self.finished() + running >= self.s.trials:
+            if self.finished() + running >= self.s.trials or (
+                    self.s.timeout is not None
+                    and time.perf_counter() - self.started > self.s.timeout):
                 return []
             return self._ask()
         finally:

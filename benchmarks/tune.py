@@ -1,0 +1,134 @@
+"""rlf tune's targets: does a tune of at most an hour find settings that beat the shipped
+preset on new seeds, and what does the tuner itself cost?
+
+    python benchmarks/tune.py run [--env Pendulum-v1] [--minutes 60] [--out build/tune-bench]
+        1. rlf tune ppo on the env at the preset's budget, TPE + median pruner, one seed per
+           trial (0), until --minutes have passed (no new trial after that);
+        2. the best trial's best.json and the shipped preset, each trained on 5 new seeds
+           (1000-1004, never a trial's), as one sweep;
+        3. their scores (the mean of the last 3 evaluations of 20 episodes) compared in
+           rliable's terms (rlf report): the mean difference tuned - shipped with its
+           stratified bootstrap 95% interval, P(tuned > shipped), the IQMs;
+        4. the tuner's time (sampling, pruning, storage: tune.json) against the trials'
+           training time.
+        Everything lands in --out; results.json holds the figures.
+    python benchmarks/tune.py random-scores
+        The mean return of uniformly random actions over 100 episodes per env (the "random"
+        column of rlfoundations/presets/reference_scores.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import _path  # noqa: F401  (the repository's src/ on sys.path)
+
+SEEDS = range(1000, 1005)
+LAST = 3
+
+
+def random_scores(envs: list[str], episodes: int = 100) -> dict[str, float]:
+    import gymnasium as gym
+    import numpy as np
+
+    out = {}
+    for env_id in envs:
+        env = gym.make(env_id)
+        env.action_space.seed(0)
+        returns = []
+        for ep in range(episodes):
+            env.reset(seed=ep)
+            done, total = False, 0.0
+            while not done:
+                _, r, term, trunc, _ = env.step(env.action_space.sample())
+                total += float(r)
+                done = term or trunc
+            returns.append(total)
+        out[env_id] = round(float(np.mean(returns)), 3)
+        print(f"{env_id}: {out[env_id]}", flush=True)
+    return out
+
+
+def run(env: str, minutes: float, out: Path, workers: int, trials: int,
+        budget: int | None = None) -> dict:
+    from rlfoundations.experiments.report import report
+    from rlfoundations.experiments.sweep import make_jobs, run_jobs
+    from rlfoundations.experiments.tune import TuneSettings, tune
+    from rlfoundations.settings import PPOSettings, load_preset
+    from rlfoundations.trainer import versions
+
+    preset = load_preset(PPOSettings, env, None)
+    budget = budget or int(preset.get("total_timesteps", 100_000))
+    eval_every = max(1, budget // 10)
+    t0 = time.perf_counter()
+    summary = tune(TuneSettings(algo="ppo", env=env, trials=trials, budget=budget,
+                                eval_every=eval_every, eval_episodes=20, last=LAST,
+                                workers=workers, out=str(out / "tune"), timeout=60 * minutes),
+                   progress=False)
+    tune_s = time.perf_counter() - t0
+    print(json.dumps({k: summary[k] for k in ("trials", "states", "best_value",
+                                              "tuner_overhead")}), flush=True)
+    best = out / "tune" / "best.json"
+    evaluation = {"eval_every": eval_every, "eval_episodes": 20, "total_timesteps": budget}
+    jobs = (make_jobs("ppo", [{}], SEEDS, out / "eval" / "tuned",
+                      {"env": env, "preset": str(best.resolve()), **evaluation})
+            + make_jobs("ppo", [{}], SEEDS, out / "eval" / "shipped", {"env": env,
+                                                                       **evaluation}))
+    t1 = time.perf_counter()
+    run_jobs(jobs, out / "eval", workers, progress=False)
+    eval_s = time.perf_counter() - t1
+    r = report([f"tuned={out / 'eval' / 'tuned'}", f"shipped={out / 'eval' / 'shipped'}"],
+               last=LAST, reps=20_000, plot=out / "profiles.png")
+    comparison = r.comparisons["tuned > shipped"]
+    results = {
+        "env": env, "budget": budget, "minutes": minutes, "workers": workers,
+        "tune_wall_s": round(tune_s, 1), "eval_wall_s": round(eval_s, 1),
+        "trials": summary["trials"], "states": summary["states"],
+        "best_trial": summary["best_trial"], "best_objective": summary["best_value"],
+        "best_settings": summary["best_settings"], "importances": summary["importances"],
+        "tuner_overhead": summary["tuner_overhead"],
+        "tuner_s": summary["tuner_driver_s"] + summary["tuner_worker_s"],
+        "trials_train_wall_s": summary["trials_train_wall_s"],
+        "raw_mean": {g: v["raw_mean_by_env"][env] for g, v in r.groups.items()},
+        "iqm_normalized": {g: v["iqm"] for g, v in r.groups.items()},
+        "mean_difference_normalized": comparison["mean_difference"],
+        "probability_of_improvement": comparison["probability_of_improvement"],
+        "beats_preset": comparison["mean_difference"][1] > 0,
+        "machine": {"cpus": os.cpu_count(), "load_avg_1m_at_end": os.getloadavg()[0],
+                    "processor": platform.processor() or platform.machine()},
+        "versions": versions(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    print(json.dumps(results, indent=2))
+    return results
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--env", default="Pendulum-v1")
+    r.add_argument("--minutes", type=float, default=60.0)
+    r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--trials", type=int, default=1000)
+    r.add_argument("--out", type=Path, default=Path("build/tune-bench"))
+    r.add_argument("--budget", type=int, default=None, help="env steps per run (default: "
+                   "the preset's)")
+    s = sub.add_parser("random-scores")
+    s.add_argument("--envs", nargs="+", default=[
+        "CartPole-v1", "Acrobot-v1", "MountainCar-v0", "Pendulum-v1", "HalfCheetah-v5",
+        "Hopper-v5", "Walker2d-v5", "Swimmer-v5", "Ant-v5"])
+    a = p.parse_args()
+    if a.cmd == "run":
+        run(a.env, a.minutes, a.out, a.workers, a.trials, a.budget)
+    else:
+        print(json.dumps(random_scores(a.envs)))
+
+
+if __name__ == "__main__":
+    main()
