@@ -67,9 +67,27 @@ def test_bad_input_is_one_line_and_starts_nothing(tmp_path, capsys):
     assert not out.exists()  # nothing was started or written
 
 
-def test_builtin_spaces_are_valid():
+def test_a_trial_is_the_envs_preset_with_sampled_values(tmp_path):
+    """A trial's jobs: the env, its preset under the sampled values, the tune's budget and
+    evaluations, one run directory per seed; every built-in space is valid."""
+    from rlfoundations.experiments.tune import Tuner
+    from rlfoundations.settings import builtin_presets
+    from rlfoundations.trainer import settings_for
+
     for algo in ("reinforce", "a2c", "ppo"):
         assert load_space(algo, None)
+    tuner = Tuner(TuneSettings(algo="ppo", env="Pendulum-v1", trials=2, budget=20_000,
+                               seeds=2, out=str(tmp_path / "t")))
+    jobs = tuner.more()
+    assert [j.seed for j in jobs] == [0, 1] and jobs[1].run_dir.endswith("trial0000/seed1")
+    settings = settings_for("ppo", **jobs[0].as_kwargs())
+    assert settings.env == "Pendulum-v1" and settings.total_timesteps == 20_000
+    assert settings.eval_every == 2_000
+    assert settings.reward_scale == builtin_presets("ppo")["Pendulum-v1"]["reward_scale"]
+    space = load_space("ppo", None)
+    assert settings.n_epochs in space["n_epochs"]["choices"]
+    assert space["lr"]["low"] <= settings.lr <= space["lr"]["high"]
+    assert settings.batch_size <= settings.n_steps * settings.num_envs
 
 
 def test_the_pruner_stops_the_run_at_that_evaluation(tmp_path):

@@ -458,7 +458,7 @@ class Tuner:
         values = _feasible(self.s.algo, {k: _suggest(trial, k, spec)
                                          for k, spec in self.space.items()}, self.base)
         trial.set_user_attr("settings", json.loads(json.dumps(values)))
-        settings = {**self.common, **values}
+        settings = {"env": self.s.env, **self.common, **values}
         label = f"trial{trial.number:04d}"
         jobs = [Job(self.s.algo, settings, label, seed,
                     str(self.out / label / f"seed{seed}"),
