@@ -108,6 +108,7 @@ nav:
       - Tabular MDPs: mdp.md
       - Tabular TD learning: td.md
       - Exercise 4, REINFORCE and RLHF: rlhf.md
+      - Tuning and reporting: tune.md
   - Results:
       - Experiments: experiments.md
       - Benchmarks: benchmarks.md
