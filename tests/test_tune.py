@@ -88,6 +88,12 @@ def test_a_trial_is_the_envs_preset_with_sampled_values(tmp_path):
     assert settings.n_epochs in space["n_epochs"]["choices"]
     assert space["lr"]["low"] <= settings.lr <= space["lr"]["high"]
     assert settings.batch_size <= settings.n_steps * settings.num_envs
+    # a range of whole numbers is an integer range only for a setting that is an integer
+    from rlfoundations.experiments.tune import check_space
+
+    ranges = check_space("ppo", {"n_steps": {"low": 32, "high": 256, "log": True},
+                                 "vf_coef": {"low": 0, "high": 1}}, "s")
+    assert ranges["n_steps"]["int"] and not ranges["vf_coef"]["int"]
 
 
 def test_the_pruner_stops_the_run_at_that_evaluation(tmp_path):

@@ -135,6 +135,7 @@ def check_space(algo: str, space: Any, where: str) -> dict[str, dict]:
         raise ValueError(f"{where}: expected a JSON object of parameters, e.g. "
                          '{"lr": {"low": 1e-5, "high": 1e-2, "log": true}}')
     names = {f.name for f in dataclasses.fields(cls)}
+    checked: dict[str, dict] = {}
     for name, spec in space.items():
         if name not in names:
             raise ValueError(f"{where}: unknown parameter {name!r} for {algo}; valid: "
@@ -152,7 +153,7 @@ def check_space(algo: str, space: Any, where: str) -> dict[str, dict]:
                                  "list, and nothing beside it")
             values = spec["choices"]
         else:
-            extra = sorted(set(spec) - {"low", "high", "log"})
+            extra = sorted(set(spec) - {"low", "high", "log", "int"})
             if extra or "low" not in spec or "high" not in spec:
                 raise ValueError(f"{where}: parameter {name!r}: a range is {{\"low\": L, "
                                  f"\"high\": H, \"log\": false}}" + (
@@ -167,7 +168,19 @@ def check_space(algo: str, space: Any, where: str) -> dict[str, dict]:
             values = [low, high]
         for v in values:
             validate(cls, {name: v}, f"{where}: parameter {name!r}", cross=False)
-    return space
+        if "choices" not in spec:  # an integer range only for a setting that is an integer
+            spec = {**spec, "int": isinstance(spec["low"], int) and isinstance(
+                spec["high"], int) and not _takes(cls, name, spec["low"] + 0.5)}
+            checked[name] = spec
+    return {**space, **checked}
+
+
+def _takes(cls: type, name: str, value: float) -> bool:
+    try:
+        validate(cls, {name: value}, "", cross=False)
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def _suggest(trial, name: str, spec: dict):
@@ -178,8 +191,8 @@ def _suggest(trial, name: str, spec: dict):
         value = trial.suggest_categorical(name, choices)
         return json.loads(value) if isinstance(value, str) and value.startswith("[") else value
     low, high, log = spec["low"], spec["high"], bool(spec.get("log", False))
-    if isinstance(low, int) and isinstance(high, int):
-        return trial.suggest_int(name, low, high, log=log)
+    if spec.get("int"):
+        return trial.suggest_int(name, int(low), int(high), log=log)
     return trial.suggest_float(name, float(low), float(high), log=log)
 
 
