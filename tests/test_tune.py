@@ -99,9 +99,8 @@ def test_a_trial_is_the_envs_preset_with_sampled_values(tmp_path):
 def test_the_pruner_stops_the_run_at_that_evaluation(tmp_path):
     """Five finished trials whose evaluations were all 500: a run evaluating far below their
     median is pruned at its first evaluation after the warm-up, and stops training there."""
-    from rlfoundations.trainer import Trainer, settings_for
-
     from rlfoundations.experiments.tune import _storage, _url
+    from rlfoundations.trainer import Trainer, settings_for
 
     db = tmp_path / "study.db"
     study = optuna.create_study(study_name=STUDY_NAME, storage=_storage(_url(db)),
