@@ -61,6 +61,7 @@ from rlfoundations.settings import (
     Count,
     Seed,
     TrainSettings,
+    check,
     load_preset,
     settings_class,
     validate,
@@ -651,6 +652,11 @@ def tune(s: TuneSettings, progress: bool = False) -> dict:
     """Run the study to ``s.trials`` finished trials (continuing the one in ``s.out``); the
     summary (also in ``out/tune.json``). Ctrl-C: the running trials save and are queued
     again, and KeyboardInterrupt is raised."""
+    check(s, "tune settings")  # types and ranges, one line each
+    try:
+        import optuna  # noqa: F401
+    except ImportError:
+        raise ValueError("rlf tune needs Optuna: pip install 'rlfoundations[tune]'") from None
     if s.backend not in ("local", "ray"):
         raise ValueError(f"--backend must be 'local' or 'ray', got {s.backend!r}")
     if s.backend == "ray" and s.ray_address:
