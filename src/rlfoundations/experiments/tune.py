@@ -307,9 +307,11 @@ class Reporter:
         else:
             prune = storage.get_trial(self.trial_id).state.is_finished()
         self.seconds += time.perf_counter() - t0
-        if not prune or self.watch:
+        try:
             storage.set_trial_user_attr(self.trial_id, f"tuner_s_seed{self.seed}",
                                         self.seconds)
+        except RuntimeError:  # the driver has just told the trial (pruned): it is finished
+            pass
         if prune:
             raise optuna.TrialPruned(f"pruned at env step {env_steps} (evaluation "
                                      f"{value:.4g})")
