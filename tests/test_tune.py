@@ -122,6 +122,13 @@ def test_the_pruner_stops_the_run_at_that_evaluation(tmp_path):
     assert reporter.last_step == 2
     assert trainer.state.env_steps < 2048
     assert sorted(study.trials[-1].intermediate_values) == [1, 2]
+    # the trial's other seeds: on while it runs, stopped once it is told pruned
+    other = Reporter(str(db), trial._trial_id, "median", evaluations=8, eval_every=256,
+                     seed=1, watch=False)
+    other(256, 0.0)
+    study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+    with pytest.raises(optuna.TrialPruned):
+        other(512, 0.0)
 
 
 def _rlf(args: list[str], cwd: Path) -> subprocess.Popen:
