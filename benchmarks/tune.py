@@ -12,6 +12,8 @@ preset on new seeds, and what does the tuner itself cost?
         4. the tuner's time (sampling, pruning, storage: tune.json) against the trials'
            training time.
         Everything lands in --out; results.json holds the figures.
+    python benchmarks/tune.py evaluate [--env ...] [--out ...]
+        Steps 2 to 4 alone, on the tune in --out (one stopped early: its trials so far).
     python benchmarks/tune.py random-scores
         The mean return of uniformly random actions over 100 episodes per env (the "random"
         column of rlfoundations/presets/reference_scores.json).
@@ -54,25 +56,45 @@ def random_scores(envs: list[str], episodes: int = 100) -> dict[str, float]:
     return out
 
 
-def run(env: str, minutes: float, out: Path, workers: int, trials: int,
-        budget: int | None = None) -> dict:
-    from rlfoundations.experiments.report import report
-    from rlfoundations.experiments.sweep import make_jobs, run_jobs
-    from rlfoundations.experiments.tune import TuneSettings, tune
+def _settings(env: str, out: Path, workers: int, trials: int, minutes: float,
+              budget: int | None):
+    from rlfoundations.experiments.tune import TuneSettings
     from rlfoundations.settings import PPOSettings, load_preset
-    from rlfoundations.trainer import versions
 
     preset = load_preset(PPOSettings, env, None)
     budget = budget or int(preset.get("total_timesteps", 100_000))
-    eval_every = max(1, budget // 10)
+    return TuneSettings(algo="ppo", env=env, trials=trials, budget=budget,
+                        eval_every=max(1, budget // 10), eval_episodes=20, last=LAST,
+                        workers=workers, out=str(out / "tune"), timeout=60 * minutes)
+
+
+def run(env: str, minutes: float, out: Path, workers: int, trials: int,
+        budget: int | None = None) -> dict:
+    from rlfoundations.experiments.tune import tune
+
+    s = _settings(env, out, workers, trials, minutes, budget)
     t0 = time.perf_counter()
-    summary = tune(TuneSettings(algo="ppo", env=env, trials=trials, budget=budget,
-                                eval_every=eval_every, eval_episodes=20, last=LAST,
-                                workers=workers, out=str(out / "tune"), timeout=60 * minutes),
-                   progress=False)
+    summary = tune(s, progress=False)
     tune_s = time.perf_counter() - t0
     print(json.dumps({k: summary[k] for k in ("trials", "states", "best_value",
                                               "tuner_overhead")}), flush=True)
+    return evaluate(s, out, summary, tune_s, minutes)
+
+
+def evaluate(s, out: Path, summary: dict | None = None, tune_s: float = float("nan"),
+             minutes: float = float("nan")) -> dict:
+    """Steps 2 to 4 on the tune in ``out/tune`` (also one that was stopped early: its
+    trials so far)."""
+    from rlfoundations.experiments.report import report
+    from rlfoundations.experiments.sweep import make_jobs, run_jobs
+    from rlfoundations.experiments.tune import Tuner
+    from rlfoundations.trainer import versions
+
+    if summary is None:
+        tuner = Tuner(s)
+        tuner.write_tables()
+        summary = tuner.summary(float("nan"))
+    env, workers, budget, eval_every = s.env, s.workers, s.budget, s.eval_every
     best = out / "tune" / "best.json"
     evaluation = {"eval_every": eval_every, "eval_episodes": 20, "total_timesteps": budget}
     jobs = (make_jobs("ppo", [{}], SEEDS, out / "eval" / "tuned",
@@ -119,6 +141,13 @@ def main() -> None:
     r.add_argument("--out", type=Path, default=Path("build/tune-bench"))
     r.add_argument("--budget", type=int, default=None, help="env steps per run (default: "
                    "the preset's)")
+    e = sub.add_parser("evaluate", help="steps 2-4 on the tune already in --out")
+    e.add_argument("--env", default="Pendulum-v1")
+    e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--out", type=Path, default=Path("build/tune-bench"))
+    e.add_argument("--budget", type=int, default=None)
+    e.add_argument("--trials", type=int, default=1000)
+    e.add_argument("--minutes", type=float, default=60.0)
     s = sub.add_parser("random-scores")
     s.add_argument("--envs", nargs="+", default=[
         "CartPole-v1", "Acrobot-v1", "MountainCar-v0", "Pendulum-v1", "HalfCheetah-v5",
@@ -126,6 +155,9 @@ def main() -> None:
     a = p.parse_args()
     if a.cmd == "run":
         run(a.env, a.minutes, a.out, a.workers, a.trials, a.budget)
+    elif a.cmd == "evaluate":
+        evaluate(_settings(a.env, a.out, a.workers, a.trials, a.minutes, a.budget), a.out,
+                 minutes=a.minutes)
     else:
         print(json.dumps(random_scores(a.envs)))
 

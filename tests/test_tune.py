@@ -151,7 +151,7 @@ TUNE = ["tune", "ppo", "--env", "CartPole-v1", "--trials", "2", "--budget", "204
         "batch_size=64", "--set", "n_epochs=1", "--quiet", "--out", "t"]
 
 
-def test_a_killed_tune_resumes_with_no_lost_and_no_repeated_trial(tmp_path):
+def test_a_killed_tune_resumes_with_no_lost_and_no_repeated_trial(tmp_path, capsys):
     (tmp_path / "space.json").write_text(json.dumps({"lr": {"low": 1e-4, "high": 1e-2,
                                                             "log": True}}))
     args = [*TUNE, "--space", "space.json"]
@@ -169,9 +169,13 @@ def test_a_killed_tune_resumes_with_no_lost_and_no_repeated_trial(tmp_path):
         first.wait(30)
     done = out / "trial0000" / "seed0" / "summary.json"
     stamp = done.stat().st_mtime_ns
-    again = _rlf(args, tmp_path)
-    stdout, stderr = again.communicate(timeout=180)
-    assert again.returncode == 0, stderr
+    # the same command again (in this process: the CLI's own start is the killed one's)
+    cwd = Path.cwd()
+    os.chdir(tmp_path)
+    try:
+        assert main(args) == 0
+    finally:
+        os.chdir(cwd)
     assert done.stat().st_mtime_ns == stamp  # the finished trial was not run again
     study = optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{out / 'study.db'}")
     states = [t.state.name for t in study.trials]
@@ -193,7 +197,7 @@ def test_a_killed_tune_resumes_with_no_lost_and_no_repeated_trial(tmp_path):
     assert (out / "history.png").stat().st_size > 0
     summary = json.loads((out / "tune.json").read_text())
     assert summary["recovered"] == 1 and summary["best_trial"] == best_trial.number
-    assert "best: trial" in stdout
+    assert f"best: trial {best_trial.number}" in capsys.readouterr().out
 
 
 @pytest.mark.slow
