@@ -564,7 +564,7 @@ class Tuner:
         for t in trials:
             settings = t.user_attrs.get("settings", {})
             w.writerow([t.number, _state(t), "" if t.value is None else f"{t.value:.6g}",
-                        *[json.dumps(settings.get(n, t.params.get(n, ""))) for n in names],
+                        *[_cell(settings.get(n, t.params.get(n))) for n in names],
                         t.user_attrs.get("train_wall_s", ""), t.user_attrs.get("error", "")])
         atomic_write(self.out / "trials.csv", buf.getvalue())
         preset = self.best_preset()
@@ -602,6 +602,10 @@ class Tuner:
                 "tuner_driver_s": round(self.tuner_s, 4),
                 "tuner_worker_s": round(reporter_s, 4),
                 "tuner_overhead": ((self.tuner_s + reporter_s) / train_s) if train_s else None}
+
+
+def _cell(value) -> str:
+    return "" if value is None else json.dumps(value)
 
 
 def _train_s(result: dict) -> float:
