@@ -74,6 +74,7 @@ NOT_SEARCHED = (*RESERVED, "env", "preset", "overwrite", "save", "eval_every", "
                 "checkpoint_every_s", "tensorboard", "runs_root")
 SAMPLERS = ("tpe", "random", "qmc", "gp", "cmaes")
 PRUNERS = ("median", "halving", "none")
+TABLES_EVERY_S = 30.0
 
 
 @dataclass
@@ -267,7 +268,8 @@ class Reporter:
     """``Trainer.on_eval`` of a trial's run, in its worker: each evaluation goes to the
     study (the first seed's: ``watch``), and the run stops (``optuna.TrialPruned``) when the
     pruner says so or, for the other seeds, when the trial has been pruned already. The time
-    it takes is the tuner's, recorded in the trial (``tuner_s_seedS``)."""
+    it takes is the tuner's, recorded in the trial (``tuner_s_seedS``) when the run stops
+    there or reaches its budget (every time without a ``budget``: one write less a call)."""
 
     db: str
     trial_id: int
@@ -276,6 +278,7 @@ class Reporter:
     eval_every: int
     seed: int
     watch: bool
+    budget: int | None = None  # env steps: the tuner's time is stored at the last evaluation
     seconds: float = 0.0
     last_step: int = -1
     _trial: Any = field(default=None, repr=False)
@@ -306,12 +309,14 @@ class Reporter:
                 prune = trial.should_prune()
         else:
             prune = storage.get_trial(self.trial_id).state.is_finished()
+        last = prune or self.budget is None or env_steps >= self.budget
         self.seconds += time.perf_counter() - t0
-        try:
-            storage.set_trial_user_attr(self.trial_id, f"tuner_s_seed{self.seed}",
-                                        self.seconds)
-        except RuntimeError:  # the driver has just told the trial (pruned): it is finished
-            pass
+        if last:
+            try:
+                storage.set_trial_user_attr(self.trial_id, f"tuner_s_seed{self.seed}",
+                                            self.seconds)
+            except RuntimeError:  # the driver has just told the trial (pruned): finished
+                pass
         if prune:
             raise optuna.TrialPruned(f"pruned at env step {env_steps} (evaluation "
                                      f"{value:.4g})")
@@ -361,6 +366,8 @@ class Tuner:
         self.pending: dict[int, dict] = {}  # trial number -> its trial, jobs and results
         self.tuner_s = 0.0
         self.started = time.perf_counter()
+        self._finished: int | None = None
+        self._tables_at = -math.inf  # when trials.csv and best.json were last written
 
     def _fixed(self) -> tuple[dict, dict]:
         """The ``--set`` values, and every run's settings besides the searched ones: the
@@ -448,7 +455,13 @@ class Tuner:
         self.study.enqueue_trial(params, user_attrs={"rerun_of": number})
 
     def finished(self) -> int:
-        """Trials that count towards ``trials``: complete, pruned, or failed on their own."""
+        """Trials that count towards ``trials``: complete, pruned, or failed on their own
+        (counted once from the study, then as they are told)."""
+        if self._finished is None:
+            self._finished = self._count_finished()
+        return self._finished
+
+    def _count_finished(self) -> int:
         import optuna
 
         states = optuna.trial.TrialState
@@ -479,7 +492,9 @@ class Tuner:
         jobs = [Job(self.s.algo, settings, label, seed,
                     str(self.out / label / f"seed{seed}"),
                     Reporter(str(self.db.resolve()), trial._trial_id, self.s.pruner,
-                             self.evaluations, self.eval_every, seed, watch=seed == 0))
+                             self.evaluations, self.eval_every, seed, watch=seed == 0,
+                             budget=self.budget if self.cls.budget_unit == "env_steps"
+                             else None))
                 for seed in range(self.s.seeds)]
         self.pending[trial.number] = {"trial": trial, "jobs": len(jobs), "results": {},
                                       "told": False}
@@ -495,24 +510,28 @@ class Tuner:
                 # at once: the trial's other seeds see it at their next evaluation and stop
                 self._tell(entry["trial"], {job.seed: result})
                 entry["told"] = True
-                self.write_tables()
+                self._tables()
             if len(entry["results"]) == entry["jobs"]:
                 del self.pending[number]
                 if not entry["told"]:
                     self._tell(entry["trial"], entry["results"])
-                    self.write_tables()
+                    self._tables()
         finally:
             self.tuner_s += time.perf_counter() - t0
 
     def _tell(self, trial, results: dict[int, dict]) -> None:
+        """Tell the study how ``trial`` ended (an interrupted one is queued again)."""
         import optuna
 
+        interrupted = any(status_of(r) == "interrupted" for r in results.values())
+        if self._finished is not None and not interrupted:
+            self._finished += 1
         states = optuna.trial.TrialState
         statuses = {seed: status_of(r) for seed, r in results.items()}
         errors = {seed: str(r.get("error", "")) for seed, r in results.items()}
         train_s = sum(_train_s(r) for r in results.values())
         trial.set_user_attr("train_wall_s", round(train_s, 4))
-        if any(v == "interrupted" for v in statuses.values()):
+        if interrupted:
             self._interrupted(trial._trial_id, trial.number, trial.params)
             return
         pruned = [seed for seed, e in errors.items() if e.startswith("TrialPruned")]
@@ -551,8 +570,14 @@ class Tuner:
         validate(self.cls, {**preset, "env": self.s.env}, "best.json")  # trainable as is
         return preset
 
+    def _tables(self) -> None:
+        """After a trial: the tables, at most every ``TABLES_EVERY_S`` (and at the end)."""
+        if time.perf_counter() - self._tables_at > TABLES_EVERY_S:
+            self.write_tables()
+
     def write_tables(self) -> None:
-        """trials.csv and best.json, after every finished trial."""
+        """trials.csv and best.json (the study itself is in study.db all along)."""
+        self._tables_at = time.perf_counter()
         import csv
         import io
 
