@@ -651,28 +651,34 @@ def _state(t) -> str:
 
 
 def history_plot(study, path: Path, title: str) -> None:
-    """The objective of every complete trial, and the best so far, by trial number."""
+    """The objective of every complete trial and the best so far, by trial number; a pruned
+    trial at the last evaluation it reported."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    done = [t for t in study.get_trials(deepcopy=False) if t.value is not None]
-    if not done:
+    trials = [t for t in study.get_trials(deepcopy=False) if t.value is not None]
+    done = [t for t in trials if t.state.name == "COMPLETE"]
+    pruned = [t for t in trials if t.state.name == "PRUNED"]
+    if not trials:
         return
-    xs = [t.number for t in done]
-    ys = [t.value for t in done]
-    best = [max(ys[: i + 1]) for i in range(len(ys))]
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.scatter(xs, ys, s=14, label="trial objective")
-    ax.step(xs, best, where="post", color="C1", label="best so far")
+    if pruned:
+        ax.scatter([t.number for t in pruned], [t.value for t in pruned], s=10, marker="x",
+                   color="0.6", label="pruned (its last evaluation)")
+    if done:
+        xs, ys = [t.number for t in done], [t.value for t in done]
+        ax.scatter(xs, ys, s=14, color="C0", label="complete: objective")
+        ax.step(xs, [max(ys[: i + 1]) for i in range(len(ys))], where="post", color="C1",
+                label="best so far")
     ax.set_xlabel("trial")
     ax.set_ylabel("objective")
     ax.set_title(title)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
