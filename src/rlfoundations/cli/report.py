@@ -76,7 +76,9 @@ def main(argv: list[str], prog: str) -> int:
     for pair, c in r.comparisons.items():
         console.print(f"P({pair}) = {_ci(c['probability_of_improvement'])}; mean "
                       f"difference {_ci(c['mean_difference'])}")
-    for line in r.skipped:
+    for line in r.skipped[:5]:
         print(f"left out: {line}")
+    if len(r.skipped) > 5:
+        print(f"... and {len(r.skipped) - 5} more left out (report.json lists them)")
     print(f"report.json and profiles.png in {out}")
     return 0
