@@ -109,6 +109,7 @@ nav:
       - Tabular TD learning: td.md
       - Off-policy (DQN, SAC, TD3): offpolicy.md
       - Exercise 4, REINFORCE and RLHF: rlhf.md
+      - Tuning and reporting: tune.md
   - Results:
       - Experiments: experiments.md
       - Benchmarks: benchmarks.md
