@@ -1,7 +1,10 @@
-"""Tabular TD learning: N runs stepped together against a plain per-step Python loop.
+"""Tabular TD learning: N runs stepped together against a plain per-step Python loop, and
+the episodes each control algorithm's preset needs on FrozenLake 8x8 and Taxi.
 
     python benchmarks/td.py speed [--runs 1000] [--episodes 500] [--loop-runs 20]
                                   [--repeats 3]
+    python benchmarks/td.py budgets [--runs 100] [--mdps frozenlake8x8 taxi]
+                                    [--algos sarsa ...] [--checks 20] [--seed 0]
 
 ``speed``: Q-learning on CliffWalking (epsilon 0.1, alpha 0.5, gamma 1), 1,000 runs of 500
 episodes each through ``rlfoundations.td.learn_q``, against the loop that Gymnasium's
@@ -9,6 +12,13 @@ tutorials and most course code write (one run at a time, ``env.step`` and one Q-
 update per step), timed on ``--loop-runs`` runs and scaled to the same number of runs (the
 runs are independent, so the loop's time is linear in them). CPU time of this process
 (numpy is single-threaded at these sizes), medians over ``--repeats``; the two alternate.
+
+``budgets``: every control algorithm with its built-in preset (``rlfoundations/presets/
+td.json``, gamma 0.99 as the built-in MDPs have it) for the preset's budget of episodes,
+``--runs`` runs; the exact value of each run's greedy policy at the start is checked
+``--checks`` times along the budget. Printed per algorithm: the fraction of runs within 1%
+of V* at the budget, the first check at which at least 95% were, and the median regret in
+percent of V*. soft-q's greedy policy is compared with the hard V* as the others'.
 """
 
 from __future__ import annotations
@@ -75,6 +85,38 @@ def speed(args) -> None:
     print(f"| ratio | {lp / v:.0f}x |")
 
 
+def budgets(args) -> None:
+    from rlfoundations.mdp.examples import make
+    from rlfoundations.td import CONTROL_ALGOS, learn_q
+    from rlfoundations.td.presets import preset_for
+
+    rows = []
+    for name in args.mdps:
+        mdp = make(name)
+        for algo in args.algos or CONTROL_ALGOS:
+            budget = int(preset_for(mdp, algo).get("episodes", 0))
+            if not budget:
+                print(f"{name} {algo}: no preset", flush=True)
+                continue
+            t0 = time.process_time()
+            res = learn_q(mdp, algo=algo, runs=args.runs, seed=args.seed,
+                          eval_every=max(1, budget // args.checks))
+            seconds = time.process_time() - t0
+            regret = (res.V_star_start - res.greedy_value) / abs(res.V_star_start)
+            within = (regret <= 0.01).mean(axis=0)  # a NaN value (never ends) is not within
+            met = np.flatnonzero(within >= 0.95)
+            first = str(res.eval_episodes[met[0]]) if len(met) else "missed"
+            row = (f"| {name} | {algo} | {budget} | {within[-1]:.2f} | {first} | "
+                   f"{100 * np.nanmedian(regret[:, -1]):.2f} | {seconds:.0f} |")
+            rows.append(row)
+            print(row, flush=True)
+    print(f"\n{args.runs} runs, gamma 0.99; within: V*(start) - V^greedy(start) <= 1% of V*")
+    print("| MDP | algorithm | budget (episodes) | within 1% at the budget | first check "
+          ">= 95% | median regret % | CPU s |")
+    print("|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -83,8 +125,14 @@ def main() -> None:
     sp.add_argument("--episodes", type=int, default=500)
     sp.add_argument("--loop-runs", type=int, default=20)
     sp.add_argument("--repeats", type=int, default=3)
+    bp = sub.add_parser("budgets", help="each control algorithm's preset budget, 100 runs")
+    bp.add_argument("--runs", type=int, default=100)
+    bp.add_argument("--mdps", nargs="+", default=["frozenlake8x8", "taxi"])
+    bp.add_argument("--algos", nargs="+", default=None)
+    bp.add_argument("--checks", type=int, default=20)
+    bp.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
-    speed(args)
+    speed(args) if args.what == "speed" else budgets(args)
 
 
 if __name__ == "__main__":

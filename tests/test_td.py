@@ -13,8 +13,15 @@ from rlfoundations.mdp.examples import from_gymnasium, make
 from rlfoundations.mdp.model import TabularMDP
 from rlfoundations.mdp.policies import softmax_policy
 from rlfoundations.mdp.solvers import policy_evaluation, value_iteration
-from rlfoundations.td import Schedule, greedy_values, learn_q, soft_value_iteration
+from rlfoundations.td import (
+    CONTROL_ALGOS,
+    Schedule,
+    greedy_values,
+    learn_q,
+    soft_value_iteration,
+)
 from rlfoundations.td.prediction import predict_v
+from rlfoundations.td.presets import builtin_td_presets, check_presets, preset_for
 from rlfoundations.td.problems import maximization_bias, random_policy, random_walk
 from rlfoundations.td.sampling import Sampler
 
@@ -220,6 +227,41 @@ def test_n_step_sarsa_with_n_1_is_sarsa():
     assert np.array_equal(a.Q, b.Q) and np.array_equal(a.returns, b.returns)
 
 
+# ------------------------------------------------------------------ presets
+def test_the_presets_load_and_fill_what_the_caller_leaves_out():
+    table = builtin_td_presets()
+    for name in ("frozenlake8x8", "taxi"):
+        assert set(CONTROL_ALGOS) <= set(table[name]), name
+    lake = make("frozenlake8x8")
+    want = preset_for(lake, "q-learning")
+    assert want["episodes"] > 2 and want["omega"]
+    got = learn_q(lake, algo="q-learning", runs=2, episodes=2).settings
+    assert got is not None and got.episodes == 2  # the caller's, over the preset's
+    assert (got.alpha, got.omega, got.epsilon) == (want["alpha"], want["omega"], want["epsilon"])
+    plain = learn_q(lake, preset="none", runs=2, episodes=2).settings
+    assert plain is not None and plain.omega is None and plain.epsilon == Schedule(0.1)
+    assert preset_for(lake.with_gamma(0.9), "q-learning") == {}  # tuned at gamma 0.99 only
+    assert preset_for(make("frozenlake"), "q-learning") == {}  # the 4x4 lake has none
+
+
+MATCH = {"name": "m", "states": 2, "actions": 1, "gamma": 0.9}
+
+
+@pytest.mark.parametrize("doc, words", [
+    ({"m": {"sarsa": {}}}, "'matches' must give exactly"),
+    ({"m": {"matches": {**MATCH, "size": 1}}}, "'matches' must give exactly"),
+    ({"m": {"matches": MATCH, "sarsaa": {}}}, "unknown algorithm 'sarsaa'"),
+    ({"m": {"matches": MATCH, "sarsa": {"alpah": 0.1}}}, "unknown setting 'alpah'"),
+    ({"m": {"matches": MATCH, "sarsa": {"omega": 0.3}}}, "omega must be"),
+    ({"m": {"matches": MATCH, "sarsa": {"episodes": 1.5}}}, "episodes must be an integer"),
+    ({"m": {"matches": MATCH, "sarsa": {"epsilon": "cubic"}}}, "schedule 'cubic'"),
+])
+def test_a_bad_preset_is_one_line(doc, words):
+    with pytest.raises(ValueError) as err:
+        check_presets(doc, "presets")
+    assert words in str(err.value) and "\n" not in str(err.value)
+
+
 # ------------------------------------------------------------------ the command line
 def test_rlf_td_prints_the_figures_and_writes_the_curves(tmp_path, capsys):
     import json
@@ -244,12 +286,55 @@ def test_rlf_td_prints_the_figures_and_writes_the_curves(tmp_path, capsys):
     (["--runs", "0"], "runs must be >= 1"),
     (["--epsilon", "cubic"], "schedule 'cubic'"),
     (["--env", "nowhere"], "unknown MDP 'nowhere'"),
-    (["--omega", "0.3"], "omega must be in (0.5, 1]"),
+    (["--omega", "0.3"], "omega must be 0 (no 1/N(s,a) factor) or in (0.5, 1]"),
 ])
 def test_rlf_td_bad_input_is_one_line(argv, words, capsys):
     from rlfoundations.cli import main
 
     assert main(["td", "sarsa", "--episodes", "2", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rlf: error: ") and words in err and "\n" not in err
+
+
+def test_rlf_td_applies_the_preset_and_options_override_it(tmp_path, capsys):
+    import json
+
+    from rlfoundations.cli import main
+
+    base = ["td", "expected-sarsa", "--env", "frozenlake8x8", "--runs", "2", "--episodes", "2",
+            "--json"]
+    want = preset_for(make("frozenlake8x8"), "expected-sarsa")
+    assert main(base) == 0
+    got = json.loads(capsys.readouterr().out)["settings"]
+    assert got["episodes"] == 2 and got["epsilon"] == str(want["epsilon"])
+    assert got["omega"] == want["omega"] and got["alpha"] == want["alpha"]
+    assert main([*base, "--alpha", "linear:0.5:0.1:2", "--omega", "0"]) == 0
+    got = json.loads(capsys.readouterr().out)["settings"]
+    assert got["alpha"] == "linear:0.5:0.1:2" and got["omega"] == 0
+    assert got["epsilon"] == str(want["epsilon"])
+    assert main([*base, "--preset", "none"]) == 0
+    assert json.loads(capsys.readouterr().out)["settings"]["omega"] is None
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"alpha": 0.1, "epsilom": 0.2}')
+    assert main([*base, "--preset", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown setting 'epsilom'" in err and "\n" not in err
+
+
+@pytest.mark.parametrize("doc, words", [
+    ('"transitions": [["a", 0, "end", 1.0, 1.0]], "initial": [0, 1], "terminal": ["end"]',
+     "no start state"),
+    ('"transitions": [["a", 0, "end", 1.0, 1.0]], "action_mask": [[false], [true]]',
+     "without an available action"),
+    ('"transitions": [["a", 0, "end", 1.0, NaN]], "terminal": ["end"]',
+     "reward must be a finite number"),
+])
+def test_rlf_td_on_an_mdp_it_cannot_learn_on_is_one_line(doc, words, tmp_path, capsys):
+    from rlfoundations.cli import main
+
+    path = tmp_path / "m.json"
+    path.write_text('{"gamma": 0.9, "states": ["a", "end"], "actions": 1, ' + doc + "}")
+    assert main(["td", "q-learning", "--env", str(path), "--runs", "2", "--episodes", "2"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("rlf: error: ") and words in err and "\n" not in err
 

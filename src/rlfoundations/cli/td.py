@@ -19,6 +19,7 @@ import numpy as np
 import tyro
 
 from rlfoundations.td.control import CONTROL_ALGOS
+from rlfoundations.td.schedules import Schedule
 
 TDAlgo = Literal["sarsa", "q-learning", "expected-sarsa", "double-q", "n-step-sarsa", "soft-q",
                  "mc", "td0", "n-step-td", "td-lambda"]
@@ -35,22 +36,33 @@ class TDSettings:
     """a built-in MDP (rlf mdp list), a JSON file, or a Gymnasium toy-text id (FrozenLake-v1)"""
     gamma: float | None = None
     """discount factor (default: the MDP's own)"""
+    preset: str | None = None
+    """control: settings for this MDP and algorithm (default: the built-in preset of the MDP,
+    if it has one, docs/td.md); a built-in MDP name, a JSON file of settings, or 'none'.
+    Every option given overrides it"""
     runs: int = 100
     """independent runs, stepped together"""
-    episodes: int = 500
-    """episodes per run"""
-    alpha: float = 0.1
-    """step size (with --omega: alpha / N(s,a)^omega)"""
+    episodes: int | None = None
+    """episodes per run (default: the preset's budget, else 500)"""
+    alpha: str | None = None
+    """step size, a number or a schedule as --epsilon (with --omega: alpha / N(s,a)^omega);
+    default: the preset's, else 0.1"""
     omega: float | None = None
-    """step sizes alpha / N(s,a)^omega, omega in (0.5, 1] (default: constant alpha)"""
-    behaviour: Literal["epsilon-greedy", "softmax"] = "epsilon-greedy"
-    """control: the behaviour policy built from Q"""
-    epsilon: str = "0.1"
-    """exploration: a number, linear:START:END:EPISODES or exponential:START:FLOOR:DECAY"""
-    temperature: str = "1.0"
-    """softmax temperature (a schedule as --epsilon); soft-q's tau is its first value"""
-    n: int = 1
-    """steps of n-step-sarsa and n-step-td"""
+    """step sizes alpha / N(s,a)^omega, omega in (0.5, 1], or 0 for alpha alone (default: the
+    preset's, else 0)"""
+    behaviour: Literal["epsilon-greedy", "softmax"] | None = None
+    """control: the behaviour policy built from Q (default: the preset's, else
+    epsilon-greedy)"""
+    epsilon: str | None = None
+    """exploration: a number, linear:START:END:EPISODES or exponential:START:FLOOR:DECAY
+    (default: the preset's, else 0.1)"""
+    temperature: str | None = None
+    """softmax temperature (a schedule as --epsilon); soft-q's tau is its first value
+    (default: the preset's, else 1.0)"""
+    n: int | None = None
+    """steps of n-step-sarsa and n-step-td (default: the preset's, else 1)"""
+    q_init: float | None = None
+    """control: initial Q of every available pair (default: the preset's, else 0)"""
     lam: float = 0.9
     """lambda of td-lambda"""
     traces: Literal["accumulating", "replacing"] = "accumulating"
@@ -59,8 +71,9 @@ class TDSettings:
     """mc: first-visit (default: every-visit)"""
     policy: Literal["random", "optimal"] = "random"
     """prediction: the policy whose V^pi is learned (uniform random, or greedy of Q*)"""
-    eval_every: int = 50
-    """control: exact value of every run's greedy policy every this many episodes"""
+    eval_every: int | None = None
+    """control: exact value of every run's greedy policy every this many episodes (default:
+    the preset's, else 50)"""
     max_episode_steps: int = 10_000
     """cut an episode after this many steps (it then bootstraps)"""
     seed: int = 0
@@ -92,6 +105,12 @@ def main(argv: list[str], prog: str) -> int:
     return 0
 
 
+def _schedule(value) -> float | Schedule:
+    """A number (constant) as a float, any other schedule text as a Schedule."""
+    sch = Schedule.parse(value)
+    return sch.start if sch.kind == "constant" else sch
+
+
 def _ci(x: np.ndarray) -> list[float]:
     from rlfoundations.stats import bootstrap_ci
 
@@ -103,13 +122,25 @@ def _ci(x: np.ndarray) -> list[float]:
     return [float(lo), float(hi)]
 
 
+DEFAULTS: dict[str, object] = {
+    "episodes": 500, "alpha": 0.1, "omega": None, "behaviour": "epsilon-greedy",
+    "epsilon": "0.1", "temperature": "1.0", "n": 1, "q_init": 0.0, "eval_every": 50}
+"""What an option left out is when no preset gives it."""
+
+
 def _control(mdp, s: TDSettings) -> tuple[dict, dict[str, np.ndarray]]:
     from rlfoundations.td import Schedule, learn_q
+    from rlfoundations.td.presets import preset_for
 
-    res = learn_q(mdp, algo=s.algo, runs=s.runs, episodes=s.episodes, alpha=s.alpha,
-                  omega=s.omega, behaviour=s.behaviour, epsilon=Schedule.parse(s.epsilon),
-                  temperature=Schedule.parse(s.temperature), n=s.n, seed=s.seed,
-                  eval_every=s.eval_every, max_episode_steps=s.max_episode_steps)
+    given = {k: getattr(s, k) for k in DEFAULTS if getattr(s, k) is not None}
+    preset = preset_for(mdp, s.algo, s.preset)
+    values = {**DEFAULTS, **preset, **given}
+    values["alpha"] = _schedule(values["alpha"])
+    for k in ("epsilon", "temperature"):
+        values[k] = Schedule.parse(values[k])
+    s.episodes = int(values["episodes"])
+    res = learn_q(mdp, preset="none", algo=s.algo, runs=s.runs, seed=s.seed,
+                  max_episode_steps=s.max_episode_steps, **values)
     tail = max(1, s.episodes // 10)
     online = np.nanmean(res.returns[:, -tail:], axis=1)
     final_err = res.q_error[:, -1]
@@ -124,7 +155,9 @@ def _control(mdp, s: TDSettings) -> tuple[dict, dict[str, np.ndarray]]:
         "greedy_value_at_start": float(np.nanmean(value)), "greedy_value_at_start_ci": _ci(value),
         "v_star_at_start": res.V_star_start,
         "runs_within_1pct_of_v_star": float(within.mean()),
-        "runs_whose_greedy_policy_never_ends": int(np.isnan(value).sum())}
+        "runs_whose_greedy_policy_never_ends": int(np.isnan(value).sum()),
+        "settings": {k: v if v is None or isinstance(v, int | float | str) else str(v)
+                     for k, v in values.items()}}
     curves = {"episode": np.arange(1, s.episodes + 1),
               "online_return": np.nanmean(res.returns, axis=0),
               "q_error_inf": np.nanmean(res.q_error, axis=0)}
@@ -140,8 +173,13 @@ def _prediction(mdp, s: TDSettings) -> tuple[dict, dict[str, np.ndarray]]:
 
     pi = (uniform_policy(mdp.q_mask) if s.policy == "random"
           else greedy_policy(optimal_q(mdp)[0], mdp.q_mask))
+    alpha = _schedule(s.alpha if s.alpha is not None else DEFAULTS["alpha"])
+    if not isinstance(alpha, float):
+        raise ValueError(f"--alpha of {s.algo}: a number (prediction has no step-size "
+                         f"schedule), got {s.alpha!r}")
+    s.episodes = s.episodes if s.episodes is not None else 500
     res = predict_v(mdp, pi, s.algo, runs=s.runs, episodes=s.episodes,  # type: ignore[arg-type]
-                    alpha=s.alpha, n=s.n, lam=s.lam, traces=s.traces,
+                    alpha=alpha, n=s.n if s.n is not None else 1, lam=s.lam, traces=s.traces,
                     first_visit=s.first_visit, seed=s.seed,
                     max_episode_steps=s.max_episode_steps)
     final = res.rms[:, -1]

@@ -16,12 +16,15 @@ Each algorithm moves one entry of Q toward a target after every step (alpha the 
 
 Behaviour policies are the lesson's (section 71.2): epsilon-greedy around argmax_a Q(s,a)
 (ties broken at random), or softmax(Q(s,a) / tau), with a schedule over each run's
-episodes. Step sizes are constant or 1 / N(s,a)^omega, N(s,a) the run's visit count.
+episodes. Step sizes are alpha (constant, or a schedule over episodes) times 1 / N(s,a)^omega
+where omega is given, N(s,a) the run's visit count. Per-MDP presets (``td.presets``) give
+the settings a caller leaves out.
 
 Measured against the exact answer: the trace records, per run and episode, the online
 return, ||Q - Q*||_inf over the available (s, a) (Q* from value iteration, or the soft Q* of
 soft value iteration for soft-q), and every ``eval_every`` episodes the exact value of the
-run's greedy policy at the start distribution, against V*'s (the regret that matters).
+run's greedy policy at the start distribution, against V*'s (the regret that matters; for
+soft-q too, the hard V*: its greedy policy is judged by the return it earns).
 """
 
 from __future__ import annotations
@@ -50,10 +53,10 @@ class ControlSettings:
     """Episodes per run."""
     runs: int = 100
     """Independent runs, stepped together."""
-    alpha: float = 0.1
-    """Step size (the constant one, or the scale of 1/N^omega)."""
+    alpha: float | Schedule = 0.1
+    """Step size (the constant one, or the scale of 1/N^omega); a schedule over episodes."""
     omega: float | None = None
-    """None: constant alpha; else alpha / N(s,a)^omega, N the run's visit count."""
+    """None or 0: alpha alone; else alpha / N(s,a)^omega, N the run's visit count."""
     behaviour: Literal["epsilon-greedy", "softmax"] = "epsilon-greedy"
     epsilon: Schedule = field(default_factory=lambda: Schedule(0.1))
     temperature: Schedule = field(default_factory=lambda: Schedule(1.0))
@@ -75,11 +78,16 @@ class ControlSettings:
         for name in ("episodes", "runs", "n", "max_episode_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not (np.isfinite(self.alpha) and self.alpha > 0):
+        if isinstance(self.alpha, Schedule):
+            ends = self.alpha(np.array([0, int(self.episodes) - 1]))
+            if not (ends > 0).all():
+                raise ValueError(f"alpha must be > 0 over the episodes, got {self.alpha}")
+        elif not (np.isfinite(self.alpha) and self.alpha > 0):
             raise ValueError(f"alpha must be > 0, got {self.alpha}")
-        if self.omega is not None and not 0.5 < self.omega <= 1.0:
-            raise ValueError(f"omega must be in (0.5, 1] (the step sizes must sum to "
-                             f"infinity, their squares not), got {self.omega}")
+        if self.omega is not None and self.omega != 0 and not 0.5 < self.omega <= 1.0:
+            raise ValueError(f"omega must be 0 (no 1/N(s,a) factor) or in (0.5, 1] (the "
+                             f"step sizes must sum to infinity, their squares not), got "
+                             f"{self.omega}")
         if self.eval_every < 0:
             raise ValueError(f"eval_every must be >= 0, got {self.eval_every}")
 
@@ -90,6 +98,9 @@ class ControlResult:
 
     Shapes: (runs, episodes) for ``returns``, ``lengths``, ``q_error``; (runs, evals) for
     ``greedy_value``, evaluated after the episodes in ``eval_episodes``; (runs, S, A) for Q.
+    ``Q_star`` is what ``q_error`` is measured against (soft-q: the soft Q* of its tau);
+    ``V_star_start`` is always the (hard) V* at the start, which the greedy policy's exact
+    value is compared with.
     """
 
     Q: np.ndarray
@@ -157,12 +168,23 @@ class _Behaviour:
 
 
 def learn_q(mdp: TabularMDP, settings: ControlSettings | None = None,
-            **overrides) -> ControlResult:
+            preset: str | None = None, **overrides) -> ControlResult:
     """Run ``settings.runs`` independent runs of ``settings.algo`` on ``mdp`` for
-    ``settings.episodes`` episodes each; every figure measured against Q* and V*."""
-    s = settings or ControlSettings()
-    if overrides:
-        s = ControlSettings(**{**s.__dict__, **overrides})
+    ``settings.episodes`` episodes each; every figure measured against Q* and V*.
+
+    Without ``settings``, the built-in preset for ``mdp`` and the algorithm (if it has one,
+    ``rlfoundations/presets/td.json``) fills every setting not in ``overrides``; ``preset``
+    "none" uses the defaults of ``ControlSettings`` instead, a built-in MDP name or a JSON
+    file of settings picks that preset (then also over ``settings``)."""
+    from rlfoundations.td.presets import preset_for
+
+    if settings is None or preset is not None:
+        base = settings or ControlSettings()
+        algo = overrides.get("algo", base.algo)
+        values = preset_for(mdp, algo, preset)
+        s = ControlSettings(**{**base.__dict__, **values, **overrides})
+    else:
+        s = ControlSettings(**{**settings.__dict__, **overrides}) if overrides else settings
     s.check()
     return _Control(mdp, s).run()
 
@@ -176,11 +198,13 @@ class _Control:
         N, S, A = s.runs, mdp.S, mdp.A
         tau = float(s.temperature.start) if s.algo == "soft-q" else None
         self.Q_star, self.V_star_start = optimal_q(mdp, tau)
+        if tau is not None:  # the greedy policy's value is a hard value: against V*
+            self.V_star_start = optimal_q(mdp)[1]
         init = np.where(mdp.q_mask, s.q_init, -np.inf)
         init[self.sampler.ends] = np.where(mdp.q_mask[self.sampler.ends], 0.0, -np.inf)
         self.Q = np.broadcast_to(init, (N, S, A)).copy()
         self.Q2 = self.Q.copy() if s.algo == "double-q" else None
-        self.visits = np.zeros((N, S, A), dtype=np.int64) if s.omega is not None else None
+        self.visits = np.zeros((N, S, A), dtype=np.int64) if s.omega else None
         self.runs = np.arange(N)
         self.episode = np.zeros(N, dtype=np.int64)
         self.G = np.zeros(N)
@@ -265,10 +289,12 @@ class _Control:
         """Q(s,a) += alpha_t (target - Q(s,a)) in the live runs."""
         n = self.runs[live]
         st, at = state[live], a[live]
-        alpha = self.s.alpha
+        sched = self.s.alpha
+        alpha: float | np.ndarray = sched(self.episode[n]) if isinstance(sched, Schedule) \
+            else sched
         if self.visits is not None:
             self.visits[n, st, at] += 1
-            alpha = self.s.alpha / self.visits[n, st, at] ** self.s.omega
+            alpha = alpha / self.visits[n, st, at] ** self.s.omega
         Q[n, st, at] += alpha * (target[live] - Q[n, st, at])
 
     def _count_start(self, a, live) -> None:

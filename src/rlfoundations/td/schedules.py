@@ -48,6 +48,13 @@ class Schedule:
             return self.start + (self.end - self.start) * np.minimum(k / self.over, 1.0)
         return np.maximum(self.end, self.start * self.decay ** k)
 
+    def __str__(self) -> str:
+        """The text that :meth:`parse` reads back."""
+        if self.kind == "constant":
+            return f"{self.start:g}"
+        last = self.over if self.kind == "linear" else f"{self.decay:g}"
+        return f"{self.kind}:{self.start:g}:{self.end:g}:{last}"
+
     @classmethod
     def parse(cls, text: str | float | Schedule) -> Schedule:
         """``0.1`` (constant), ``linear:1.0:0.05:200`` (start, end, over) or
