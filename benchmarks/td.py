@@ -24,10 +24,15 @@ percent of V*. soft-q's greedy policy is compared with the hard V* as the others
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
-import numpy as np
+# one BLAS thread: the exact evaluations (batched dense solves, S = 501 on Taxi) spin
+# threads that waste ten times the CPU time on a shared machine
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 
 def vectorized(runs: int, episodes: int, seed: int) -> float:
@@ -110,6 +115,9 @@ def budgets(args) -> None:
                    f"{100 * np.nanmedian(regret[:, -1]):.2f} | {seconds:.0f} |")
             rows.append(row)
             print(row, flush=True)
+            print("    within 1% at each check: " + " ".join(
+                f"{e}:{w:.2f}" for e, w in zip(res.eval_episodes, within, strict=True)),
+                flush=True)
     print(f"\n{args.runs} runs, gamma 0.99; within: V*(start) - V^greedy(start) <= 1% of V*")
     print("| MDP | algorithm | budget (episodes) | within 1% at the budget | first check "
           ">= 95% | median regret % | CPU s |")

@@ -240,6 +240,8 @@ def test_the_presets_load_and_fill_what_the_caller_leaves_out():
     assert (got.alpha, got.omega, got.epsilon) == (want["alpha"], want["omega"], want["epsilon"])
     plain = learn_q(lake, preset="none", runs=2, episodes=2).settings
     assert plain is not None and plain.omega is None and plain.epsilon == Schedule(0.1)
+    for algo in CONTROL_ALGOS:  # every entry runs (a number is a constant schedule)
+        assert learn_q(lake, algo=algo, runs=1, episodes=1).returns.shape == (1, 1)
     assert preset_for(lake.with_gamma(0.9), "q-learning") == {}  # tuned at gamma 0.99 only
     assert preset_for(make("frozenlake"), "q-learning") == {}  # the 4x4 lake has none
 
@@ -307,7 +309,7 @@ def test_rlf_td_applies_the_preset_and_options_override_it(tmp_path, capsys):
     assert main(base) == 0
     got = json.loads(capsys.readouterr().out)["settings"]
     assert got["episodes"] == 2 and got["epsilon"] == str(want["epsilon"])
-    assert got["omega"] == want["omega"] and got["alpha"] == want["alpha"]
+    assert got["omega"] == want["omega"] and got["alpha"] == str(want["alpha"])
     assert main([*base, "--alpha", "linear:0.5:0.1:2", "--omega", "0"]) == 0
     got = json.loads(capsys.readouterr().out)["settings"]
     assert got["alpha"] == "linear:0.5:0.1:2" and got["omega"] == 0

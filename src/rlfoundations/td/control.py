@@ -78,6 +78,10 @@ class ControlSettings:
         for name in ("episodes", "runs", "n", "max_episode_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("epsilon", "temperature"):
+            if not isinstance(getattr(self, name), Schedule):
+                raise TypeError(f"{name} must be a Schedule (Schedule(0.1) for a constant), "
+                                f"got {getattr(self, name)!r}")
         if isinstance(self.alpha, Schedule):
             ends = self.alpha(np.array([0, int(self.episodes) - 1]))
             if not (ends > 0).all():

@@ -81,12 +81,15 @@ def _parsed(values: dict[str, Any], where: str) -> dict[str, Any]:
 
     kw: dict[str, Any] = {}
     for key, value in values.items():
-        if key in ("epsilon", "temperature", "alpha") and isinstance(value, str):
+        if key in ("epsilon", "temperature") and isinstance(value, int | float) and \
+                not isinstance(value, bool):
+            value = Schedule(float(value))  # a number: a constant schedule
+        elif key in ("epsilon", "temperature", "alpha") and isinstance(value, str):
             value = Schedule.parse(value)
         elif key in ("episodes", "n", "eval_every"):
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"{where}: {key} must be an integer, got {value!r}")
-        elif key in ("alpha", "omega", "q_init", "epsilon", "temperature"):
+        elif key in ("alpha", "omega", "q_init"):
             if not isinstance(value, int | float) or isinstance(value, bool):
                 raise ValueError(f"{where}: {key} must be a number, got {value!r}")
             value = float(value)
