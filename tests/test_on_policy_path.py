@@ -58,13 +58,17 @@ def test_lessons_reinforce_solves_at_the_same_env_steps_as_before_the_refactor(s
 def test_every_algorithm_satisfies_the_protocol_and_declares_its_budget():
     space = gym.spaces.Box(-1, 1, (4,), np.float32)
     for name, cls in ALGORITHMS.items():
-        s = settings_for(name, env="CartPole-v1")
-        agent = cls(s, space, gym.spaces.Discrete(2), np.random.default_rng(0))
+        box = name in ("sac", "td3")  # off-policy continuous control: a bounded Box
+        small = {"buffer_size": 1000} if name in ("dqn", "sac", "td3") else {}
+        s = settings_for(name, env="Pendulum-v1" if box else "CartPole-v1", **small)
+        actions = gym.spaces.Box(-2, 2, (1,), np.float32) if box else gym.spaces.Discrete(2)
+        agent = cls(s, space, actions, np.random.default_rng(0))
         assert isinstance(agent, Algorithm)
         unit, used, total = agent.budget()
         assert (unit, used) == (s.budget_unit, 0) and total == s.budget
         assert unit == ("episodes" if name == "reinforce" else "env_steps")
-        assert set(agent.metrics) >= {"loss", "lr"}
+        loss = "q_loss" if name in ("dqn", "sac", "td3") else "loss"
+        assert set(agent.metrics) >= {loss, "lr"}
 
 
 # ------------------------------------------------------------------ actors

@@ -86,7 +86,8 @@ def _run(root: Path, algo: str, env: str, seed: int, evals: list[float], **summa
     run.mkdir(parents=True)
     (run / "config.json").write_text(json.dumps({"algo": algo, "env": env, "seed": seed}))
     (run / "summary.json").write_text(json.dumps({"final_eval_mean": evals[-1], **summary}))
-    rows = ["kind,env_steps,eval_mean"] + [f"eval,{i},{v}" for i, v in enumerate(evals)]
+    rows = ["kind,env_steps,wall_s,episode,return,length,eval_mean"] + [
+        f"eval,{i},{i},,,,{v}" for i, v in enumerate(evals)]
     (run / "progress.csv").write_text("\n".join(rows) + "\n")
     return run
 

@@ -174,7 +174,8 @@ def _fmt(v):
 
 # The columns every progress.csv has (the trainer's episode columns); the others are the
 # algorithm's metrics and the evaluations', all numbers.
-PROGRESS_COLUMNS = ("kind", "env_steps", "wall_s", "episode", "return", "length")
+PROGRESS_COLUMNS = ("kind",)
+"""The column every progress.csv has (training runs, RLHF runs: each adds its own)."""
 
 
 def read_progress(run_dir: str | Path, kind: str | None = None) -> list[dict]:
