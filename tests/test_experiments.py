@@ -131,6 +131,7 @@ def test_sweep_cli_checks_settings_before_running(tmp_path, capsys):
     assert code == 2 and "expected KEY=VALUE" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # Ray starts in about 6 s; the real-cluster tests are slow too
 def test_sweep_on_ray(tmp_path):
     pytest.importorskip("ray")
     jobs = make_jobs("reinforce", grid({"normalize_returns": [True, False]}), range(1),

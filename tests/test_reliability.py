@@ -41,7 +41,7 @@ def _one_line(err: str) -> str:
 
 
 # ------------------------------------------------------------ 3. sweeps outlive trials
-@pytest.mark.parametrize("workers", ["1", "2"])
+@pytest.mark.parametrize("workers", [pytest.param("1", marks=pytest.mark.slow), "2"])
 def test_failing_trial_is_recorded_and_the_others_reported(tmp_path, capsys, workers):
     out = tmp_path / "sw"
     argv = ["sweep", "reinforce", "--grid", f"env=CartPole-v1,{RAISING}", "--set",

@@ -151,6 +151,7 @@ TUNE = ["tune", "ppo", "--env", "CartPole-v1", "--trials", "2", "--budget", "204
         "batch_size=64", "--set", "n_epochs=1", "--quiet", "--out", "t"]
 
 
+@pytest.mark.slow  # about 12 s: make test-slow
 def test_a_killed_tune_resumes_with_no_lost_and_no_repeated_trial(tmp_path, capsys):
     (tmp_path / "space.json").write_text(json.dumps({"lr": {"low": 1e-4, "high": 1e-2,
                                                             "log": True}}))
