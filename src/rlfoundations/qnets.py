@@ -103,7 +103,20 @@ def unit_box(action_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-class SquashedGaussianPolicy(nn.Module):
+class _BoxPolicy(nn.Module):
+    """What the off-policy actors share: their sizes and the Box their unit actions map to."""
+
+    discrete = False
+    obs_normalizer: ObservationNormalizer | None = None
+
+    def __init__(self, obs_dim: int, act_dim: int, activation: str, low: np.ndarray,
+                 high: np.ndarray):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.activation = int(obs_dim), int(act_dim), activation
+        self.low, self.high = low, high
+
+
+class SquashedGaussianPolicy(_BoxPolicy):
     """SAC's actor: u ~ N(mu_theta(s), diag(sigma_theta(s))^2), a = tanh(u) in [-1, 1]^d.
 
     By the change of variables a = tanh(u), da_j/du_j = 1 - tanh(u_j)^2, so
@@ -115,17 +128,12 @@ class SquashedGaussianPolicy(nn.Module):
     layer; one head gives mu and log sigma (clipped to [LOG_STD_MIN, LOG_STD_MAX]).
     Deterministic action: tanh(mu)."""
 
-    discrete = False
-    obs_normalizer: ObservationNormalizer | None = None
-
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int],
                  activation: str, low: np.ndarray, high: np.ndarray):
-        super().__init__()
-        self.obs_dim, self.act_dim, self.activation = int(obs_dim), int(act_dim), activation
+        super().__init__(obs_dim, act_dim, activation, low, high)
         self.trunk = nn.Sequential(*mlp([self.obs_dim, *hidden], activation),
                                    ACTIVATIONS[activation]())
         self.head = nn.Linear(int(hidden[-1]), 2 * self.act_dim)
-        self.low, self.high = low, high
 
     def mean_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.head(self.trunk(obs)).chunk(2, -1)
@@ -149,18 +157,13 @@ class SquashedGaussianPolicy(nn.Module):
         return SquashedActor(self, rng)
 
 
-class DeterministicPolicy(nn.Module):
+class DeterministicPolicy(_BoxPolicy):
     """TD3's actor: mu_theta(s) = tanh(f_theta(s)) in [-1, 1]^d."""
-
-    discrete = False
-    obs_normalizer: ObservationNormalizer | None = None
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int],
                  activation: str, low: np.ndarray, high: np.ndarray):
-        super().__init__()
-        self.obs_dim, self.act_dim, self.activation = int(obs_dim), int(act_dim), activation
+        super().__init__(obs_dim, act_dim, activation, low, high)
         self.net = mlp([self.obs_dim, *hidden, self.act_dim], activation)
-        self.low, self.high = low, high
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(obs))

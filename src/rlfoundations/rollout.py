@@ -284,12 +284,9 @@ def concat_envs(batches: list[Batch]) -> Batch:
     for name in ("actions", "rewards", "terminated", "truncated", "valid"):
         fields[name] = np.concatenate([pad(getattr(b, name), T, "constant") for b in batches],
                                       axis=1)
-    offsets = np.cumsum([0] + [b.num_steps for b in batches])
-    return Batch(**fields,
-                 episode_returns=[r for b in batches for r in b.episode_returns],
-                 episode_lengths=[n for b in batches for n in b.episode_lengths],
-                 episode_end_steps=[int(o + e) for b, o in zip(batches, offsets, strict=False)
-                                    for e in b.episode_end_steps])
+    returns, lengths, ends = _episodes(batches)
+    return Batch(**fields, episode_returns=returns, episode_lengths=lengths,
+                 episode_end_steps=ends)
 
 
 def concat_time(batches: list[Batch]) -> Batch:
@@ -300,9 +297,16 @@ def concat_time(batches: list[Batch]) -> Batch:
     fields = {"obs": np.concatenate([b.obs[:-1] for b in batches] + [batches[-1].obs[-1:]])}
     for name in ("actions", "rewards", "terminated", "truncated", "valid"):
         fields[name] = np.concatenate([getattr(b, name) for b in batches])
+    returns, lengths, ends = _episodes(batches)
+    return Batch(**fields, episode_returns=returns, episode_lengths=lengths,
+                 episode_end_steps=ends)
+
+
+def _episodes(batches: list[Batch]) -> tuple[list[float], list[int], list[int]]:
+    """The episodes of ``batches`` in order (returns, lengths, end steps), the end steps
+    counted from the first batch's start (each batch's valid steps before it added)."""
     offsets = np.cumsum([0] + [b.num_steps for b in batches])
-    return Batch(**fields,
-                 episode_returns=[r for b in batches for r in b.episode_returns],
-                 episode_lengths=[n for b in batches for n in b.episode_lengths],
-                 episode_end_steps=[int(o + e) for b, o in zip(batches, offsets, strict=False)
-                                    for e in b.episode_end_steps])
+    return ([r for b in batches for r in b.episode_returns],
+            [n for b in batches for n in b.episode_lengths],
+            [int(o + e) for b, o in zip(batches, offsets, strict=False)
+             for e in b.episode_end_steps])

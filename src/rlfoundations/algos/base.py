@@ -106,6 +106,14 @@ class Algorithm(Protocol):
         ...
 
 
+def settings_from_parameter(cls: type, generic: type) -> None:
+    """``settings_type`` is the class's parameter: ``A2C(OnPolicyAlgorithm[A2CSettings])``
+    has A2CSettings (written once, where the type checker reads it too)."""
+    for base in cls.__dict__.get("__orig_bases__", ()):
+        if get_origin(base) is generic:
+            cls.settings_type = get_args(base)[0]  # type: ignore[attr-defined]
+
+
 def adam(groups: list[dict[str, Any]], eps: float = 1e-8) -> torch.optim.Adam:
     """Adam, fused where this torch build offers it on the CPU (cheaper a step: one kernel)."""
     try:
@@ -160,12 +168,8 @@ class OnPolicyAlgorithm(Generic[SettingsT]):
     metrics: ClassVar[tuple[str, ...]]
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
-        """``settings_type`` is the class's parameter: ``A2C(OnPolicyAlgorithm[A2CSettings])``
-        has A2CSettings (written once, where the type checker reads it too)."""
         super().__init_subclass__(**kwargs)
-        for base in cls.__dict__.get("__orig_bases__", ()):
-            if get_origin(base) is OnPolicyAlgorithm:
-                cls.settings_type = get_args(base)[0]
+        settings_from_parameter(cls, OnPolicyAlgorithm)
 
     def __init__(self, s: SettingsT, observation_space: gym.Space, action_space: gym.Space,
                  rng: np.random.Generator):

@@ -27,14 +27,14 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Any, ClassVar, Generic, TypeVar, get_args, get_origin
+from typing import Any, ClassVar, Generic, TypeVar
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 
-from rlfoundations.algos.base import adam, grad_norm
+from rlfoundations.algos.base import adam, grad_norm, settings_from_parameter
 from rlfoundations.checkpoint import load_state_tensors, state_tensors
 from rlfoundations.memory import check_fits
 from rlfoundations.normalization import ObservationNormalizer
@@ -76,9 +76,7 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        for base in cls.__dict__.get("__orig_bases__", ()):
-            if get_origin(base) is OffPolicyAlgorithm:
-                cls.settings_type = get_args(base)[0]
+        settings_from_parameter(cls, OffPolicyAlgorithm)
 
     def __init__(self, s: SettingsT, observation_space: gym.Space, action_space: gym.Space,
                  rng: np.random.Generator):
