@@ -262,3 +262,25 @@ def test_dqn_refuses_a_box_and_sac_an_unbounded_or_discrete_space():
     with pytest.raises(ValueError, match="unbounded"):
         TD3(settings_for("td3", save=False), gym.spaces.Box(-1, 1, (3,)),
             gym.spaces.Box(-np.inf, np.inf, (1,)), np.random.default_rng(0))
+
+
+def test_the_buffer_keeps_raw_observations_and_samples_them_normalized():
+    """With normalize_obs the actor moves the statistics as it acts; the buffer stores what
+    the env returned, and a minibatch is normalized with the statistics of when it is drawn."""
+    trainer = Trainer(settings_for("sac", save=False, normalize_obs=True, eval_every=0,
+                                   **SMOKE["sac"] | {"learning_starts": 1000}))
+    agent = trainer.agent
+    batch = agent.collect(trainer.collector)
+    n = len(agent.buffer)
+    valid = batch.valid[:, 0]
+    np.testing.assert_array_equal(agent.buffer.obs[:n], batch.obs[:-1, 0][valid])
+    stored = agent.buffer.obs[:n]  # Pendulum's raw (cos, sin, velocity): cos^2 + sin^2 = 1
+    np.testing.assert_allclose(stored[:, 0] ** 2 + stored[:, 1] ** 2, 1.0, atol=1e-5)
+    assert agent.obs_normalizer is not None and agent.obs_normalizer.rms.count > n / 2
+    data = agent.sample()
+    raw = agent.buffer.obs[: agent.buffer.size]
+    normalized = agent.obs_normalizer.normalize(raw)
+    rows = {tuple(np.round(r, 5)) for r in normalized}
+    assert all(tuple(np.round(r, 5)) in rows for r in data["obs"].numpy())
+    assert not np.allclose(normalized, raw)
+    trainer._close_envs()
