@@ -404,7 +404,7 @@ def settings_class(algo: str) -> type[TrainSettings]:
 _ADAPTERS: dict[type, Any] = {}
 
 
-def _adapter(cls: type) -> Any:
+def type_adapter(cls: type) -> Any:
     """pydantic's TypeAdapter of ``cls``, built once per class (building one is not free)."""
     if cls not in _ADAPTERS:
         from pydantic import TypeAdapter
@@ -435,7 +435,7 @@ def validate(cls: type[S], values: dict[str, Any], where: str = "settings",
     except (TypeError, ValueError) as exc:
         raise TypeError(f"{where}: {exc}") from None
     try:
-        obj = _adapter(cls).validate_json(text, strict=True)
+        obj = type_adapter(cls).validate_json(text, strict=True)
     except ValidationError as exc:
         raise _one_line(exc, where) from None
     if cross and hasattr(obj, "cross_check"):

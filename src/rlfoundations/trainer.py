@@ -69,6 +69,7 @@ from rlfoundations.settings import (
     check,
     make_settings,
     settings_class,
+    type_adapter,
     validate,
 )
 from rlfoundations.threads import ThreadChooser
@@ -162,21 +163,17 @@ class RunState:
         for key in ("solved_at", "last_eval"):  # JSON gave None for NaN
             if isinstance(run[key], list):
                 run[key] = [float("nan") if x is None else x for x in run[key]]
-        from pydantic import TypeAdapter, ValidationError
+        from pydantic import ValidationError
 
-        if cls not in _STATE_ADAPTERS:
-            _STATE_ADAPTERS[cls] = TypeAdapter(cls)
         try:
             text = json.dumps({**run, "returns": list(record.returns)})  # NaN as NaN
-            return _STATE_ADAPTERS[cls].validate_json(text, strict=True)
+            return type_adapter(cls).validate_json(text, strict=True)
         except (TypeError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
             err = exc.errors()[0] if isinstance(exc, ValidationError) else None
             what = (f"{'.'.join(map(str, err['loc']))} is {err.get('input')!r} "
                     f"({err['msg'][:1].lower() + err['msg'][1:]})" if err else str(exc))
             raise ValueError(f"{where}: in the trainer's state, {what}") from None
 
-
-_STATE_ADAPTERS: dict[type, Any] = {}
 
 
 class Trainer:
