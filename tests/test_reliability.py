@@ -476,6 +476,7 @@ except KeyboardInterrupt:
 """
 
 
+@pytest.mark.slow  # about 9 s: make test-slow (the plain Ctrl-C of a sweep stays in make test)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="pthread_kill, /proc")
 def test_ctrl_c_that_lands_on_another_thread_still_stops_the_sweep(tmp_path):
     """A SIGINT delivered to a helper thread only flags the main thread; a sweep blocked
