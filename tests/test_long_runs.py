@@ -184,6 +184,7 @@ def test_tensorboard_logs_the_usual_keys(tmp_path):
     np.testing.assert_allclose(returns, csv_returns, rtol=1e-5)
 
 
+@pytest.mark.slow  # about 15 s: make test-slow (a sweep's resume stays in test_experiments)
 def test_a_sweep_continues_an_unfinished_run_from_its_checkpoint(tmp_path):
     """A job whose folder holds its own run with a checkpoint but no summary (killed) is
     resumed, not started over: the rows already written keep their wall times."""
