@@ -36,7 +36,7 @@ COMMANDS: dict[tuple[str, ...], tuple[Command, str]] = {
     ("mdp", "solve"): (mdp.solve_main,
                        "solve or evaluate a tabular MDP (built-in name or JSON file)"),
     ("train",): (train.main,
-                 f"train an on-policy algorithm: rlf train {'|'.join(ALGORITHM_SETTINGS)}"),
+                 f"train an algorithm: rlf train {'|'.join(ALGORITHM_SETTINGS)}"),
     ("eval",): (evaluate.main, "evaluate a saved run (and record a GIF)"),
     ("plot",): (plot.main, "overlay the learning curves of runs"),
     ("demo",): (demo.main, "the main job: train CartPole until solved"),
