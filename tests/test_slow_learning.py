@@ -81,8 +81,8 @@ def test_td3_pendulum_solves_with_its_preset():
 
 
 @pytest.mark.parametrize("double_q", [False, True])
-def test_dqn_cartpole_learns_with_its_preset(double_q):
-    """The Zoo's CartPole-v1 entry (200k steps); SB3's final evaluation there is about 435."""
-    r = train("dqn", env="CartPole-v1", seed=0, double_q=double_q, eval_every=10_000,
-              save=False, quiet=True)
-    assert r["final_eval_mean"] >= 300, r
+def test_dqn_cartpole_solves_with_its_preset(double_q):
+    """The Zoo's earlier CartPole-v1 entry (50k steps): seeds 0-2 solved it at 17k to 32k."""
+    r = train("dqn", env="CartPole-v1", seed=0, double_q=double_q, eval_every=2_000,
+              target=475.0, stop_when_solved=True, save=False, quiet=True)
+    assert r["solved"], r
