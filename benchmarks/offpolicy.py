@@ -5,7 +5,7 @@
     python benchmarks/offpolicy.py solve      [--cases dqn:CartPole-v1 sac:Pendulum-v1
                                                sac:InvertedDoublePendulum-v5] [--seeds 0 1 2]
     python benchmarks/offpolicy.py table      RESULTS.json [RESULTS.json ...]
-    (each run section also takes --out RESULTS.json and --systems ours ours-1t sb3)
+    (each run section also takes --out RESULTS.json and --systems ours ours-1t sb3 sb3-ours)
 
 Sections:
 
@@ -18,7 +18,8 @@ throughput  Identical settings, the RL Zoo's (``benchmarks/presets/zoo-<ALGO>-<E
 solve       Time to solve with no flags: ours with its built-in preset, SB3 with the Zoo's
             settings, one rule for both (``_common.Judge``: a deterministic 10-episode
             evaluation after each multiple of ``EVAL_EVERY`` env steps, evaluation time
-            excluded; stop when the mean reaches the target).
+            excluded; stop when the mean reaches the target). ``sb3-ours``: SB3 with our
+            preset's settings, to tell the preset's share from the implementation's.
 
 Every finished run is added to ``--out`` at once (rewritten atomically), and a rerun with the
 same ``--out`` skips the runs already there. Run as a script, this folder would shadow the
@@ -52,8 +53,9 @@ def zoo(algo: str, env_id: str) -> dict:
 
 
 # ------------------------------------------------------------------------ Stable-Baselines3
-def sb3_model(algo: str, env_id: str, seed: int):
-    """SB3's algorithm with the Zoo's settings for (algo, env), one torch thread."""
+def sb3_model(algo: str, env_id: str, seed: int, p: dict | None = None):
+    """SB3's algorithm with the settings ``p`` (default: the Zoo's for (algo, env)), one
+    torch thread."""
     import gymnasium as gym
     import numpy as np
     import stable_baselines3 as sb3
@@ -61,7 +63,7 @@ def sb3_model(algo: str, env_id: str, seed: int):
     from stable_baselines3.common.noise import NormalActionNoise
 
     torch.set_num_threads(1)
-    p = zoo(algo, env_id)
+    p = zoo(algo, env_id) if p is None else p
     env = gym.make(env_id)
     kw = dict(learning_rate=p.get("lr"), buffer_size=p.get("buffer_size"),
               learning_starts=p.get("learning_starts"), batch_size=p.get("batch_size"),
@@ -101,10 +103,14 @@ def sb3_throughput(algo: str, env_id: str, seed: int, learning_steps: int) -> di
             "torch_threads": {"1": 1}}
 
 
-def sb3_solve(algo: str, env_id: str, seed: int) -> dict:
+def sb3_solve(algo: str, env_id: str, seed: int, ours_preset: bool = False) -> dict:
+    """SB3 under the solve rule, with the Zoo's settings or (``ours_preset``) our preset's."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    model, env = sb3_model(algo, env_id, seed)
+    from rlfoundations.settings import builtin_presets
+
+    model, env = sb3_model(algo, env_id, seed,
+                           builtin_presets(algo)[env_id] if ours_preset else None)
     judge = _common.Judge(env_id, seed, lambda obs: model.predict(obs, deterministic=True)[0],
                           EVAL_EVERY[env_id], target=TARGETS[env_id], episodes=EVAL_EPISODES)
 
@@ -175,7 +181,8 @@ def runs(args):
             for seed in args.seeds:
                 for system in [s for s in args.systems if s != "ours-1t"]:
                     yield system, case, seed, (
-                        (lambda a=algo, e=env_id, s=seed: sb3_solve(a, e, s)) if system == "sb3"
+                        (lambda a=algo, e=env_id, s=seed, o=system == "sb3-ours":
+                         sb3_solve(a, e, s, o)) if system.startswith("sb3")
                         else (lambda a=algo, e=env_id, s=seed: ours_solve(a, e, s)))
 
 
@@ -244,7 +251,7 @@ def print_tables(results: list[dict]) -> None:
         print("|---|---|---:|---:|---:|---:|")
         for case in dict.fromkeys(r["case"] for r in sv):
             base = med(r["train_s"] for r in sv if r["case"] == case and r["system"] == "sb3")
-            for system in ("ours", "sb3"):
+            for system in ("ours", "sb3", "sb3-ours"):
                 rs = [r for r in sv if r["case"] == case and r["system"] == system]
                 if rs:
                     t = med(r["train_s"] for r in rs)
@@ -262,7 +269,9 @@ def main() -> None:
                                                        "sac:InvertedDoublePendulum-v5"])
     parser.add_argument("--seeds", nargs="+", type=int, default=None)
     parser.add_argument("--learning-steps", type=int, default=20_000)
-    parser.add_argument("--systems", nargs="+", default=["ours", "ours-1t", "sb3"])
+    parser.add_argument("--systems", nargs="+", default=["ours", "ours-1t", "sb3"],
+                        help="ours (its preset), ours-1t (one torch thread; throughput), sb3 "
+                             "(the Zoo's settings), sb3-ours (SB3 with our preset's; solve)")
     parser.add_argument("--out", default="build/offpolicy.json")
     args = parser.parse_args()
     if args.section == "table":
