@@ -178,7 +178,8 @@ def test_dqn_epsilon_schedule_and_target_updates():
 
 
 SMOKE = {"dqn": dict(env="CartPole-v1", total_timesteps=600, learning_starts=200,
-                     train_freq=4, batch_size=32, steps_per_batch=200),
+                     train_freq=4, gradient_steps=1, batch_size=32, hidden=(32, 32),
+                     steps_per_batch=200),
          "sac": dict(env="Pendulum-v1", total_timesteps=300, learning_starts=100,
                      batch_size=64, hidden=(32, 32), steps_per_batch=100),
          "td3": dict(env="Pendulum-v1", total_timesteps=300, learning_starts=100,
