@@ -18,8 +18,10 @@ import argparse
 import hashlib
 import json
 import os
+import signal
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -72,6 +74,9 @@ def execute(path: Path, force: bool = False) -> Path:
         return out
     nb = nbformat.read(path, as_version=4)
     env_backend = os.environ.pop("MPLBACKEND", None)  # let ipykernel pick the inline one
+    # jupyter_client installs Python's SIGINT handler where it finds SIGINT ignored (a suite
+    # started in the background): put back what this process had
+    sigint = signal.getsignal(signal.SIGINT)
     try:
         with tempfile.TemporaryDirectory(prefix="rlf-notebook-") as cwd:
             nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
@@ -79,6 +84,8 @@ def execute(path: Path, force: bool = False) -> Path:
     finally:
         if env_backend is not None:
             os.environ["MPLBACKEND"] = env_backend
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, sigint)
     nb.metadata["rlfoundations"] = {"source_key": key}
     EXECUTED.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=EXECUTED, prefix=f".{out.name}.", suffix=".tmp")
