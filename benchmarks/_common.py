@@ -25,6 +25,20 @@ from rich.table import Table
 
 EVAL_EPISODES = 20
 TARGETS = {"CartPole-v1": 475.0, "Pendulum-v1": -200.0}
+ZOO_PPO_SCORE = {"Hopper-v5": 2410.0, "HalfCheetah-v5": 5819.0, "Walker2d-v5": 3479.0,
+                 "Swimmer-v5": 282.0, "Ant-v5": 1327.0}
+"""rl-baselines3-zoo benchmark.md, PPO at 1M steps on the v3 envs (one run each)."""
+ZOO_SAC_SCORE = {"Hopper-v5": 2326.0, "HalfCheetah-v5": 9535.0, "Walker2d-v5": 3863.0}
+"""rl-baselines3-zoo benchmark.md, SAC at 1M steps on the v3 envs (one run each)."""
+
+
+def our_curve(run_dir: str) -> list[tuple[int, float, float]]:
+    """(env steps, train wall s, eval mean) of each evaluation in a run's progress.csv."""
+    import csv
+
+    with open(Path(run_dir) / "progress.csv", newline="") as f:
+        return [(int(r["env_steps"]), float(r["wall_s"]), float(r["eval_mean"]))
+                for r in csv.DictReader(f) if r["kind"] == "eval"]
 
 
 @dataclass

@@ -61,9 +61,7 @@ PRESETS = _path.HERE / "presets"
 EVAL_EPISODES = 10
 SB3_THREADS = 1
 """SB3's torch threads (``--sb3-threads``)."""
-ZOO_SCORE = {"Hopper-v5": 2410.0, "HalfCheetah-v5": 5819.0, "Walker2d-v5": 3479.0,
-             "Swimmer-v5": 282.0, "Ant-v5": 1327.0}
-"""rl-baselines3-zoo benchmark.md, PPO at 1M steps on the v3 envs (one run each)."""
+ZOO_SCORE = _common.ZOO_PPO_SCORE
 SOLVED = {"InvertedPendulum-v5": 950.0, "InvertedDoublePendulum-v5": 9100.0}
 EVAL_EVERY = {"InvertedPendulum-v5": 1000, "InvertedDoublePendulum-v5": 5000}
 PENDULUM_BUDGET = {"InvertedPendulum-v5": 100_000, "InvertedDoublePendulum-v5": 300_000}
@@ -169,15 +167,6 @@ def ours(env_id: str, seed: int, **settings) -> dict:
             "run_dir": s.get("run_dir")}
 
 
-def our_curve(run_dir: str) -> list[tuple[int, float, float]]:
-    """(env steps, train wall s, eval mean) of each evaluation in a run's progress.csv."""
-    import csv
-
-    with open(Path(run_dir) / "progress.csv", newline="") as f:
-        return [(int(r["env_steps"]), float(r["wall_s"]), float(r["eval_mean"]))
-                for r in csv.DictReader(f) if r["kind"] == "eval"]
-
-
 # ------------------------------------------------------------------------ sections
 def section_runs(args) -> list[tuple[str, str, int, Callable[[], dict]]]:
     """(system, env, seed, thunk) for the chosen section, seeds alternating the order."""
@@ -205,7 +194,7 @@ def _thunk(args, system: str, env_id: str, seed: int):
             r = ours(env_id, seed, total_timesteps=args.steps, eval_every=ROBOT_EVAL_EVERY,
                      target=ZOO_SCORE.get(env_id), run_dir=str(run_dir), overwrite=True,
                      checkpoint_every_s=0)
-            r["curve"] = our_curve(str(run_dir))
+            r["curve"] = _common.our_curve(str(run_dir))
             return r
         return robot
     # pendulums

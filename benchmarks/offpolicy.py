@@ -5,6 +5,7 @@
     python benchmarks/offpolicy.py solve      [--cases dqn:CartPole-v1 sac:Pendulum-v1
                                                sac:InvertedDoublePendulum-v5] [--seeds 0 1 2]
     python benchmarks/offpolicy.py table      RESULTS.json [RESULTS.json ...]
+    python benchmarks/offpolicy.py efficiency RUN_DIR [RUN_DIR ...]
     (each run section also takes --out RESULTS.json and --systems ours ours-1t sb3 sb3-ours)
 
 Sections:
@@ -20,6 +21,11 @@ solve       Time to solve with no flags: ours with its built-in preset, SB3 with
             evaluation after each multiple of ``EVAL_EVERY`` env steps, evaluation time
             excluded; stop when the mean reaches the target). ``sb3-ours``: SB3 with our
             preset's settings, to tell the preset's share from the implementation's.
+efficiency  Sample efficiency and quality, from runs made with ``rlf train sac|td3 --env ENV
+            --eval-every 10000`` (hours each: they checkpoint, and ``rlf train --resume``
+            continues them; a run still going is read as far as it got): the first
+            evaluation at or above the Zoo's 1M-step PPO score (env steps, train wall s),
+            the best, and the evaluation at 1M against the Zoo's 1M-step SAC score.
 
 Every finished run is added to ``--out`` at once (rewritten atomically), and a rerun with the
 same ``--out`` skips the runs already there. Run as a script, this folder would shadow the
@@ -259,10 +265,31 @@ def print_tables(results: list[dict]) -> None:
                           f" | {sum(r['solved'] for r in rs)}/{len(rs)} | {base / t:.1f}x |")
 
 
+def efficiency(run_dirs: list[str]) -> None:
+    """The efficiency table of runs made with ``rlf train`` (see the module's docstring)."""
+    print("| run | algo | env | seed | env steps so far | first eval >= the Zoo's PPO score "
+          "(env steps / train s) | best eval | eval at 1M (the Zoo's SAC) |")
+    print("|---|---|---|---:|---:|---|---:|---|")
+    for run in run_dirs:
+        config = json.loads((Path(run) / "config.json").read_text())
+        algo, env_id = config["algo"], config["env"]
+        curve = _common.our_curve(run)
+        ppo = _common.ZOO_PPO_SCORE.get(env_id, float("nan"))
+        first = next(((n, t) for n, t, e in curve if e >= ppo), None)
+        at_1m = [e for n, t, e in curve if n >= 1_000_000]
+        sac = _common.ZOO_SAC_SCORE.get(env_id, float("nan"))
+        print(f"| {Path(run).name} | {algo} | {env_id} | {config['seed']} | "
+              f"{curve[-1][0] if curve else 0:,} | "
+              + (f"{first[0]:,} / {first[1]:.0f} s" if first else f"not yet ({ppo:.0f})")
+              + f" | {max((e for _, _, e in curve), default=float('nan')):.0f} | "
+              + (f"{at_1m[0]:.0f} ({sac:.0f})" if at_1m else f"- ({sac:.0f})") + " |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("section", choices=["throughput", "solve", "table"])
-    parser.add_argument("files", nargs="*", help="RESULTS.json files (table)")
+    parser.add_argument("section", choices=["throughput", "solve", "table", "efficiency"])
+    parser.add_argument("files", nargs="*", help="RESULTS.json files (table), run "
+                                                 "directories (efficiency)")
     parser.add_argument("--algos", nargs="+", default=["sac", "td3"])
     parser.add_argument("--envs", nargs="+", default=["HalfCheetah-v5", "Hopper-v5"])
     parser.add_argument("--cases", nargs="+", default=["dqn:CartPole-v1", "sac:Pendulum-v1",
@@ -274,6 +301,9 @@ def main() -> None:
                              "(the Zoo's settings), sb3-ours (SB3 with our preset's; solve)")
     parser.add_argument("--out", default="build/offpolicy.json")
     args = parser.parse_args()
+    if args.section == "efficiency":
+        efficiency(args.files)
+        return
     if args.section == "table":
         results = [r for f in args.files for r in json.loads(Path(f).read_text())["results"]]
         print_tables(results)
