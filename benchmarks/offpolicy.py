@@ -15,7 +15,9 @@ throughput  Identical settings, the RL Zoo's (``benchmarks/presets/zoo-<ALGO>-<E
             names): env steps per second of the *learning phase*, from ``learning_starts``
             (10k random steps, excluded) over ``--learning-steps`` more. Systems: ``ours``
             as its preset runs (``torch_threads auto``: one or two threads, timed), ``ours-1t``
-            at one torch thread, ``sb3`` at one torch thread (its fastest here).
+            at one torch thread, ``sb3`` at one torch thread (its fastest here), ``sbx``
+            (Stable-Baselines3 in JAX, its own threads; ``--sbx-python``, see
+            ``sbx_throughput``).
 solve       Time to solve with no flags: ours with its built-in preset, SB3 with the Zoo's
             settings, one rule for both (``_common.Judge``: a deterministic 10-episode
             evaluation after each multiple of ``EVAL_EVERY`` env steps, evaluation time
@@ -37,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -50,6 +53,8 @@ TARGETS = {"CartPole-v1": 475.0, "Pendulum-v1": -200.0, "InvertedDoublePendulum-
            "InvertedPendulum-v5": 950.0}
 EVAL_EVERY = {"CartPole-v1": 1000, "Pendulum-v1": 1000, "InvertedDoublePendulum-v5": 5000,
               "InvertedPendulum-v5": 1000}
+SBX_JIT_STEPS = 200
+"""SBX's first learning steps, in which JAX compiles its update: not timed."""
 SOLVE_BUDGET = {"CartPole-v1": 200_000, "Pendulum-v1": 20_000,
                 "InvertedDoublePendulum-v5": 300_000, "InvertedPendulum-v5": 100_000}
 
@@ -59,16 +64,20 @@ def zoo(algo: str, env_id: str) -> dict:
 
 
 # ------------------------------------------------------------------------ Stable-Baselines3
-def sb3_model(algo: str, env_id: str, seed: int, p: dict | None = None):
-    """SB3's algorithm with the settings ``p`` (default: the Zoo's for (algo, env)), one
-    torch thread."""
+def sb3_model(algo: str, env_id: str, seed: int, p: dict | None = None, lib: str = "sb3"):
+    """SB3's algorithm (or, ``lib`` "sbx", SBX's: the same API on JAX) with the settings
+    ``p`` (default: the Zoo's for (algo, env)); SB3 at one torch thread."""
     import gymnasium as gym
     import numpy as np
-    import stable_baselines3 as sb3
-    import torch
     from stable_baselines3.common.noise import NormalActionNoise
 
-    torch.set_num_threads(1)
+    if lib == "sbx":
+        import sbx as sb3
+    else:
+        import stable_baselines3 as sb3
+        import torch
+
+        torch.set_num_threads(1)
     p = zoo(algo, env_id) if p is None else p
     env = gym.make(env_id)
     kw = dict(learning_rate=p.get("lr"), buffer_size=p.get("buffer_size"),
@@ -88,25 +97,40 @@ def sb3_model(algo: str, env_id: str, seed: int, p: dict | None = None):
     return cls("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **kw), env
 
 
-def sb3_throughput(algo: str, env_id: str, seed: int, learning_steps: int) -> dict:
-    """SB3's learning-phase rate: wall and CPU time from learning_starts to the end."""
+def sb3_throughput(algo: str, env_id: str, seed: int, learning_steps: int,
+                   lib: str = "sb3") -> dict:
+    """SB3's (or SBX's) learning-phase rate: wall and CPU time from learning_starts to the
+    end (CPU: the process's, as JAX computes on threads of its own)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    model, env = sb3_model(algo, env_id, seed)
-    starts = model.learning_starts
+    model, env = sb3_model(algo, env_id, seed, lib=lib)
+    jit = SBX_JIT_STEPS if lib == "sbx" else 0  # SBX compiles its step in the first ones
+    starts = model.learning_starts + jit
     marks: dict[str, float] = {}
 
     class Clock(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps == starts:
-                marks["t0"], marks["c0"] = time.perf_counter(), time.thread_time()
+                marks["t0"], marks["c0"] = time.perf_counter(), time.process_time()
             return True
 
-    model.learn(total_timesteps=starts + learning_steps, callback=Clock())
-    wall, cpu = time.perf_counter() - marks["t0"], time.thread_time() - marks["c0"]
+    model.learn(total_timesteps=starts + learning_steps - jit, callback=Clock())
+    wall, cpu = time.perf_counter() - marks["t0"], time.process_time() - marks["c0"]
     env.close()
+    learning_steps -= jit
     return {"steps_per_s": learning_steps / wall, "cpu_steps_per_s": learning_steps / cpu,
-            "torch_threads": {"1": 1}}
+            "torch_threads": {"1": 1} if lib == "sb3" else {}}
+
+
+def sbx_throughput(python: str, algo: str, env_id: str, seed: int, learning_steps: int) -> dict:
+    """SBX's rate, measured by this script in ``python``'s environment (SBX needs JAX, which
+    the project's environment does not have): ``python -m venv .venv-sbx &&
+    .venv-sbx/bin/pip install sbx-rl "gymnasium[mujoco]" rich``."""
+    import subprocess
+
+    out = subprocess.run([python, __file__, "_sbx", algo, env_id, str(seed),
+                          str(learning_steps)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def sb3_solve(algo: str, env_id: str, seed: int, ours_preset: bool = False) -> dict:
@@ -180,7 +204,7 @@ def runs(args):
                     systems = args.systems if seed % 2 == 0 else args.systems[::-1]
                     for system in systems:
                         yield system, f"{algo}:{env_id}", seed, _throughput(
-                            system, algo, env_id, seed, args.learning_steps)
+                            system, algo, env_id, seed, args.learning_steps, args.sbx_python)
     else:
         for case in args.cases:
             algo, env_id = case.split(":")
@@ -192,9 +216,13 @@ def runs(args):
                         else (lambda a=algo, e=env_id, s=seed: ours_solve(a, e, s)))
 
 
-def _throughput(system, algo, env_id, seed, steps):
+def _throughput(system, algo, env_id, seed, steps, sbx_python=None):
     if system == "sb3":
         return lambda: sb3_throughput(algo, env_id, seed, steps)
+    if system == "sbx":
+        if sbx_python is None:
+            raise SystemExit("the sbx system needs --sbx-python PATH (a Python with sbx-rl)")
+        return lambda: sbx_throughput(sbx_python, algo, env_id, seed, steps)
     threads = 1 if system == "ours-1t" else "auto"
     return lambda: ours_throughput(algo, env_id, seed, steps, threads)
 
@@ -244,7 +272,7 @@ def print_tables(results: list[dict]) -> None:
         for case in dict.fromkeys(r["case"] for r in tp):
             base = med(r["steps_per_s"] for r in tp if r["case"] == case
                        and r["system"] == "sb3")
-            for system in ("ours", "ours-1t", "sb3"):
+            for system in ("ours", "ours-1t", "sb3", "sbx"):
                 rs = [r for r in tp if r["case"] == case and r["system"] == system]
                 if rs:
                     rate = med(r["steps_per_s"] for r in rs)
@@ -286,6 +314,10 @@ def efficiency(run_dirs: list[str]) -> None:
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["_sbx"]:  # one SBX measurement, in SBX's environment
+        algo, env_id, seed, steps = sys.argv[2:6]
+        print(json.dumps(sb3_throughput(algo, env_id, int(seed), int(steps), lib="sbx")))
+        return
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("section", choices=["throughput", "solve", "table", "efficiency"])
     parser.add_argument("files", nargs="*", help="RESULTS.json files (table), run "
@@ -298,7 +330,10 @@ def main() -> None:
     parser.add_argument("--learning-steps", type=int, default=20_000)
     parser.add_argument("--systems", nargs="+", default=["ours", "ours-1t", "sb3"],
                         help="ours (its preset), ours-1t (one torch thread; throughput), sb3 "
-                             "(the Zoo's settings), sb3-ours (SB3 with our preset's; solve)")
+                             "(the Zoo's settings), sb3-ours (SB3 with our preset's; solve), "
+                             "sbx (SBX, JAX; throughput; needs --sbx-python)")
+    parser.add_argument("--sbx-python", default=None,
+                        help="a Python whose environment has sbx-rl (for the sbx system)")
     parser.add_argument("--out", default="build/offpolicy.json")
     args = parser.parse_args()
     if args.section == "efficiency":
