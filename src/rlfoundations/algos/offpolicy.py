@@ -86,6 +86,9 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
             raise TypeError(f"observations must be a flat Box, got {observation_space}")
         self.obs_dim = int(observation_space.shape[0])
         self.learn_rng = np.random.default_rng(int(rng.integers(2**62)))  # minibatches
+        self.fast_step: Any = None
+        """The hand-written gradient step (``offpolicy_fast``), made at its first step; its
+        metrics are summed in a tensor and read by ``update``."""
         self.build(observation_space, action_space)
         self.optimizers: dict[str, torch.optim.Optimizer] = self.make_optimizers()
         discrete = isinstance(action_space, gym.spaces.Discrete)
@@ -161,6 +164,8 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
         ``gradient_steps`` after every ``train_freq`` once learning has started."""
         s, batches, start = self.s, [], self.env_steps
         self._sums, self._count = {}, 0
+        if self.fast_step is not None:
+            self.fast_step.metrics.reset()
         while self.env_steps - start < s.steps_per_batch and not self.finished():
             self.actor.random = self.env_steps < s.learning_starts
             self.before_steps()
@@ -192,8 +197,18 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
         """The batch's learning was done as it was collected: its mean metrics (none
         before the first gradient step: their cells stay empty), the gradient steps so far
         and the learning rate."""
+        if self.fast_step is not None:  # the fast path's sums, read once a batch
+            for key, value in self.fast_step.metrics.take().items():
+                self._sums[key] = self._sums.get(key, 0.0) + value
         means = {k: v / self._count for k, v in self._sums.items()} if self._count else {}
         return means | {"grad_steps": float(self.grad_steps), "lr": self.s.lr}
+
+    def leave_fast_path(self) -> None:
+        """Before a reference step: Adam's state goes back to the optimizers, so either path
+        continues the other."""
+        if self.fast_step is not None:
+            self.fast_step.store_adam(self.optimizers)
+            self.fast_step.forget_adam()
 
     def step(self, name: str, loss: torch.Tensor, params: list[nn.Parameter],
              norm: bool = False) -> float:
@@ -214,6 +229,8 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
     # ------------------------------------------------------------------ checkpoints
     def state_for_checkpoint(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         """Networks and targets, optimizers, the buffer, normalizer, RNGs and counters."""
+        if self.fast_step is not None:  # the same checkpoint from either path
+            self.fast_step.store_adam(self.optimizers)
         tensors = state_tensors({**self.modules(), **self.targets(),
                                  "obs_norm": self.obs_normalizer})
         groups = {}
@@ -257,4 +274,6 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
         self.learn_rng.bit_generator.state = state["learn_rng"]
         self.env_steps, self.episodes = int(state["env_steps"]), int(state["episodes"])
         self.grad_steps = int(state["grad_steps"])
+        if self.fast_step is not None:  # Adam's state from the optimizers at the next step
+            self.fast_step.forget_adam()
         self.load_extra_state(state)

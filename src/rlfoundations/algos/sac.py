@@ -23,11 +23,12 @@ The order of one gradient step is Stable-Baselines3's: the actor samples a ~ pi(
 alpha's step; the critics' step; the actor's step through the updated critics; the
 targets' Polyak step every ``target_update_interval`` gradient steps.
 
-Two paths take the same step: the fast one (``fast_update``) runs both critics as one
-batched product and keeps the critics' parameters out of the actor's backward pass (only
-dQ/da is needed); the reference (``fast_update=False``, or ``RLF_REFERENCE``) runs the critics
-one at a time and backpropagates the actor's loss into their parameters too, whose
-gradients the critics' next step then clears, as Stable-Baselines3 does.
+Two paths take the same step: the fast one (``fast_update``, ``offpolicy_fast.SACStep``)
+writes the backward pass out, over stacked critics and flat parameter buffers, and keeps the
+critics' parameters out of the actor's backward pass (only dQ/da is needed); the reference
+(``fast_update=False``, or ``RLF_REFERENCE``) is autograd: it runs the critics one at a time
+and backpropagates the actor's loss into their parameters too, whose gradients the critics'
+next step then clears, as Stable-Baselines3 does.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ import torch
 from torch import nn
 
 from rlfoundations import reference
+from rlfoundations.algos import offpolicy_fast
 from rlfoundations.algos.offpolicy import OffPolicyAlgorithm, frozen_copy, polyak
 from rlfoundations.qnets import (
     SquashedActor,
@@ -79,6 +81,12 @@ class SAC(OffPolicyAlgorithm[SACSettings]):
         self.log_alpha = LogAlpha(alpha0)
         self.target_entropy = (-float(self.act_dim) if s.target_entropy == "auto"
                                else float(s.target_entropy))
+        self.flat = {name: offpolicy_fast.flatten(m) for name, m in (
+            ("policy", self.policy), ("q", self.q), ("q_target", self.q_target),
+            ("log_alpha", self.log_alpha))}
+        """Each module's parameters, which are views of it (on either path)."""
+        self.fast_refused = offpolicy_fast.unsupported(self.policy, self.q)
+        """Why the fast step does not compute these networks (None: it does)."""
 
     def make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
         opts = {"actor": self.adam(list(self.policy.parameters())),
@@ -96,17 +104,32 @@ class SAC(OffPolicyAlgorithm[SACSettings]):
     def targets(self) -> dict[str, nn.Module]:
         return {"q_target": self.q_target}
 
+    autograd_batched = False
+    """The autograd step with the critics as one batched product (the earlier fast path,
+    which ``benchmarks/offpolicy_update.py`` times beside the others); False: one by one."""
+
     def fast(self) -> bool:
-        return self.s.fast_update and not reference.forced()
+        return (self.s.fast_update and self.fast_refused is None
+                and not reference.forced())
 
     def critics(self, q: TwinQ, obs: torch.Tensor, actions: torch.Tensor,
                 detach_params: bool = False) -> torch.Tensor:
-        """Q_k(s, a), (K, B): batched on the fast path, one by one on the reference."""
-        if self.fast():
+        """Q_k(s, a), (K, B), for the autograd step: one by one (or batched)."""
+        if self.autograd_batched:
             return q(obs, actions, detach_params)
         return q.forward_reference(obs, actions)
 
     def learn_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        if self.fast():  # the metrics are summed in fast_step.metrics
+            if self.fast_step is None:
+                self.fast_step = offpolicy_fast.SACStep(self)
+            self.fast_step.step(data, (self.grad_steps + 1) % self.s.target_update_interval == 0)
+            return {}
+        self.leave_fast_path()
+        return self.reference_step(data)
+
+    def reference_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The autograd step (the module docstring's order)."""
         obs, next_obs = data["obs"], data["next_obs"]
         actions_pi, log_prob = self.policy.sample(obs)
         out: dict[str, float] = {}

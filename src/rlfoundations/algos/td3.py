@@ -9,9 +9,11 @@ overestimation that a max (here: following the actor's argmax) puts into a learn
                          steps; the actor's loss is L_mu = -E[Q_1(s, mu_theta(s))]
 
 Exploration adds N(0, sigma^2) to mu(s) (``action_noise``), clipped to the action box.
-The fast path (``fast_update``) runs both critics as one batched product and keeps the
-critic's parameters out of the actor's backward pass; the reference runs them one by one
-and lets the actor's loss reach them (their gradients are cleared by the next critic step).
+The fast path (``fast_update``, ``offpolicy_fast.TD3Step``) writes the backward pass out,
+over stacked critics and flat parameter buffers, and keeps the critics' parameters out of
+the actor's backward pass; the reference (``fast_update=False``, or ``RLF_REFERENCE``) is
+autograd: it runs the critics one by one and lets the actor's loss reach them (their
+gradients are cleared by the next critic step).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import torch
 from torch import nn
 
 from rlfoundations import reference
+from rlfoundations.algos import offpolicy_fast
 from rlfoundations.algos.offpolicy import OffPolicyAlgorithm, frozen_copy, polyak
 from rlfoundations.qnets import DeterministicPolicy, NoisyActor, TwinQ, policy_hidden, unit_box
 from rlfoundations.settings import TD3Settings
@@ -43,6 +46,12 @@ class TD3(OffPolicyAlgorithm[TD3Settings]):
         self.policy_target = frozen_copy(self.policy)
         self.q = TwinQ(self.obs_dim, act_dim, hidden, s.activation)
         self.q_target = frozen_copy(self.q)
+        self.flat = {name: offpolicy_fast.flatten(m) for name, m in (
+            ("policy", self.policy), ("policy_target", self.policy_target), ("q", self.q),
+            ("q_target", self.q_target))}
+        """Each module's parameters, which are views of it (on either path)."""
+        self.fast_refused = offpolicy_fast.unsupported(self.policy, self.q)
+        """Why the fast step does not compute these networks (None: it does)."""
 
     def make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.adam(list(self.policy.parameters())),
@@ -59,12 +68,27 @@ class TD3(OffPolicyAlgorithm[TD3Settings]):
     def targets(self) -> dict[str, nn.Module]:
         return {"policy_target": self.policy_target, "q_target": self.q_target}
 
+    autograd_batched = False
+    """The autograd step with the critics as one batched product (the earlier fast path,
+    which ``benchmarks/offpolicy_update.py`` times beside the others); False: one by one."""
+
     def fast(self) -> bool:
-        return self.s.fast_update and not reference.forced()
+        return (self.s.fast_update and self.fast_refused is None
+                and not reference.forced())
 
     def learn_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        if self.fast():  # the metrics are summed in fast_step.metrics
+            if self.fast_step is None:
+                self.fast_step = offpolicy_fast.TD3Step(self)
+            self.fast_step.step(data, (self.grad_steps + 1) % self.s.policy_delay == 0)
+            return {}
+        self.leave_fast_path()
+        return self.reference_step(data)
+
+    def reference_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The autograd step (the module docstring's order)."""
         s, obs = self.s, data["obs"]
-        fast = self.fast()
+        fast = self.autograd_batched
         critics = (lambda q, o, a: q(o, a)) if fast else (
             lambda q, o, a: q.forward_reference(o, a))
         with torch.no_grad():
