@@ -74,27 +74,86 @@ def test_twin_q_batched_is_the_critics_one_by_one():
     assert a.grad is not None and all(p.grad is None for p in q.parameters())
 
 
+def steps(agent, n: int) -> dict[str, float]:
+    """n gradient steps, as the off-policy path takes them; the metrics update() reports."""
+    for _ in range(n):
+        agent._add(agent.learn_step(agent.sample()))
+        agent.grad_steps += 1
+    return agent.update(None)
+
+
+def learned_state(agent) -> dict[str, torch.Tensor]:
+    """What a checkpoint holds of the learning: networks, targets, Adam's moments and steps."""
+    tensors, _ = agent.state_for_checkpoint()
+    return {k: v for k, v in tensors.items() if not k.startswith("replay.")}
+
+
+def assert_same_learning(fast: dict, ref: dict) -> None:
+    assert fast.keys() == ref.keys()
+    for key in fast:
+        torch.testing.assert_close(fast[key], ref[key], rtol=1e-4, atol=2e-5,
+                                   msg=lambda m, key=key: f"{key}: {m}")
+
+
 @pytest.mark.parametrize("cls", [SAC, TD3])
 @pytest.mark.parametrize("env", list(SHAPES))
 def test_fast_update_takes_the_reference_steps(cls, env):
-    """Three gradient steps from the same networks, minibatches and torch RNG: the fast path
-    and the autograd reference end at the same parameters (to float32 rounding)."""
-    ends = []
+    """Four gradient steps from the same networks, minibatches and torch RNG (TD3: two of
+    them with the actor's step): the hand-written step and the autograd reference report the
+    same metrics and end at the same parameters, targets and Adam moments (to float32
+    rounding), on the preset's network shape."""
+    ends, metrics = [], []
     for fast in (True, False):
         torch.manual_seed(0)  # the same initial networks
         agent = filled(agent_for(cls, env, fast), np.random.default_rng(1))
+        assert agent.fast() is fast
         torch.manual_seed(3)
-        for _ in range(3):
-            agent.learn_step(agent.sample())
-            agent.grad_steps += 1
-        ends.append({k: v.detach().clone() for m in agent.modules().values()
-                     for k, v in m.state_dict().items()} | {
-            f"target.{k}": v.clone() for m in agent.targets().values()
-            for k, v in m.state_dict().items()})
-    assert ends[0].keys() == ends[1].keys()
-    for key in ends[0]:
-        torch.testing.assert_close(ends[0][key], ends[1][key], rtol=1e-4, atol=2e-5,
-                                   msg=lambda m, key=key: f"{key}: {m}")
+        metrics.append(steps(agent, 4))
+        ends.append(learned_state(agent))
+    assert set(metrics[0]) == set(metrics[1]) >= {"q_loss", "actor_loss", "q_mean"}
+    for key, value in metrics[1].items():
+        assert metrics[0][key] == pytest.approx(value, rel=1e-4, abs=1e-5), key
+    assert_same_learning(*ends)
+
+
+def test_a_clipped_log_sigma_takes_the_reference_step():
+    """Where log sigma is clipped to [LOG_STD_MIN, LOG_STD_MAX] (above, below, inside: one
+    action each) its gradient stops, on the hand-written path as through autograd's clamp."""
+    ends = []
+    for fast in (True, False):
+        torch.manual_seed(0)
+        agent = filled(agent_for(SAC, "Hopper-v5", fast), np.random.default_rng(1))
+        with torch.no_grad():
+            agent.policy.head.bias[3:] = torch.tensor([3.0, -25.0, 0.0])
+        torch.manual_seed(3)
+        steps(agent, 2)
+        ends.append(learned_state(agent))
+    assert_same_learning(*ends)
+
+
+@pytest.mark.parametrize("cls", [SAC, TD3])
+def test_the_two_paths_continue_each_other(cls):
+    """Fast, then the reference (the switch), a checkpoint loaded into a new agent, fast
+    again: the parameters and Adam's state of four reference steps; the numpy actor acts on
+    the parameters as they move (it views the flat buffer)."""
+    torch.manual_seed(0)
+    agent = filled(agent_for(cls, "Hopper-v5", True), np.random.default_rng(1))
+    torch.manual_seed(0)
+    again = agent_for(cls, "Hopper-v5", True)
+    torch.manual_seed(0)
+    ref = filled(agent_for(cls, "Hopper-v5", False), np.random.default_rng(1))
+    torch.manual_seed(3)
+    steps(ref, 4)
+    torch.manual_seed(3)
+    steps(agent, 1)
+    with reference.reference_paths():
+        steps(agent, 1)
+    again.load_checkpoint(*agent.state_for_checkpoint())
+    steps(again, 2)
+    assert again.fast_step is not None
+    assert_same_learning(learned_state(again), learned_state(ref))
+    first = next(iter(again.policy.parameters()))
+    assert np.shares_memory(again.actor.numpy[0][0], first.detach().numpy())
 
 
 def test_the_reference_switch_reaches_the_off_policy_update():
