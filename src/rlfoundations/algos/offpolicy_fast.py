@@ -20,7 +20,8 @@ moments, on every network shape the shipped presets build), arranged for the CPU
 
 SAC (B the minibatch, eps ~ N(0, 1) fixed noise, a = tanh(u), u = mu + sigma eps):
 
-    log pi(a|s) = sum_j [ -eps_j^2/2 - log sigma_j - log(2 pi)/2 - 2 (log 2 - u_j - softplus(-2 u_j)) ]
+    log pi(a|s) = sum_j [ -eps_j^2/2 - log sigma_j - log(2 pi)/2
+                          - 2 (log 2 - u_j - softplus(-2 u_j)) ]
     L_alpha = -mean_i log alpha (log pi_i + H*)       dL_alpha/dlog alpha = -mean_i (log pi_i + H*)
     y_i     = R_i + discount_i (1 - term_i) (min_k Q'_k(s'_i, a'_i) - alpha log pi(a'_i|s'_i))
     L_Q     = 1/2 sum_k mean_i (Q_k(s_i, a_i) - y_i)^2     dL_Q/dQ_ki = (Q_ki - y_i) / B
@@ -28,7 +29,9 @@ SAC (B the minibatch, eps ~ N(0, 1) fixed noise, a = tanh(u), u = mu + sigma eps
       dL_pi/da_i        = -(1/B) dQ_k*/da,   k* = argmin_k Q_k(s_i, a_i)
       dL_pi/du_ij       = dL_pi/da_ij (1 - a_ij^2) + (alpha/B) 2 a_ij   (d log pi/du = 2 tanh u)
       dL_pi/dmu_ij      = dL_pi/du_ij
-      dL_pi/dlog sig_ij = (dL_pi/du_ij sigma_ij eps_ij - alpha/B) [LOG_STD_MIN <= raw <= LOG_STD_MAX]
+      dL_pi/dlog sig_ij = (dL_pi/du_ij sigma_ij eps_ij - alpha/B) [MIN <= raw_ij <= MAX]
+
+(raw the head's log sigma before its clip to [MIN, MAX] = [LOG_STD_MIN, LOG_STD_MAX]).
 
 The actor runs once on [s; s'] (2B rows): its s' half gives a' and log pi(a'|s') for the
 target, its s half the actions of L_alpha and L_pi (the actor does not move before its own
@@ -37,7 +40,8 @@ step, so this is the reference's two forwards). The noise is drawn in the refere
 
 TD3 (mu = tanh(f_theta(s)), the smoothing noise drawn as the reference draws it):
 
-    y_i  = R_i + discount_i (1 - term_i) min_k Q'_k(s'_i, clip(mu'(s'_i) + clip(eps_i, -c, c), -1, 1))
+    a'_i = clip(mu'(s'_i) + clip(eps_i, -c, c), -1, 1)
+    y_i  = R_i + discount_i (1 - term_i) min_k Q'_k(s'_i, a'_i)
     L_Q  = sum_k mean_i (Q_k(s_i, a_i) - y_i)^2        dL_Q/dQ_ki = 2 (Q_ki - y_i) / B
     L_mu = -mean_i Q_1(s_i, mu(s_i))                 dL_mu/df_i = -(1/B) dQ_1/da (1 - mu_i^2)
 
