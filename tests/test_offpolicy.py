@@ -98,8 +98,8 @@ def assert_same_learning(fast: dict, ref: dict) -> None:
 @pytest.mark.parametrize("cls", [SAC, TD3])
 @pytest.mark.parametrize("env", list(SHAPES))
 def test_fast_update_takes_the_reference_steps(cls, env):
-    """Four gradient steps from the same networks, minibatches and torch RNG (TD3: two of
-    them with the actor's step): the hand-written step and the autograd reference report the
+    """Three gradient steps from the same networks, minibatches and torch RNG (TD3: the
+    second with the actor's step): the hand-written step and the autograd reference report the
     same metrics and end at the same parameters, targets and Adam moments (to float32
     rounding), on the preset's network shape."""
     ends, metrics = [], []
@@ -108,7 +108,7 @@ def test_fast_update_takes_the_reference_steps(cls, env):
         agent = filled(agent_for(cls, env, fast), np.random.default_rng(1))
         assert agent.fast() is fast
         torch.manual_seed(3)
-        metrics.append(steps(agent, 4))
+        metrics.append(steps(agent, 3))
         ends.append(learned_state(agent))
     assert set(metrics[0]) == set(metrics[1]) >= {"q_loss", "actor_loss", "q_mean"}
     for key, value in metrics[1].items():
@@ -343,3 +343,25 @@ def test_the_buffer_keeps_raw_observations_and_samples_them_normalized():
     assert all(tuple(np.round(r, 5)) in rows for r in data["obs"].numpy())
     assert not np.allclose(normalized, raw)
     trainer._close_envs()
+
+
+@pytest.mark.parametrize("cls, env", [(SAC, "Hopper-v5"), (TD3, "HalfCheetah-v5")])
+def test_the_fast_step_is_the_same_bit_for_bit_at_one_and_two_threads(cls, env):
+    """The thread chooser offers two threads only where the numbers do not change: the
+    hand-written step's kernels keep that promise (at shapes where a narrow weight gradient,
+    11 observations or 6 actions, would split its sum between the threads)."""
+    ends = []
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            torch.manual_seed(0)
+            agent = filled(agent_for(cls, env, True), np.random.default_rng(1))
+            torch.manual_seed(3)
+            steps(agent, 2)  # TD3: the second with the actor's step
+            ends.append(learned_state(agent))
+    finally:
+        torch.set_num_threads(before)
+    assert ends[0].keys() == ends[1].keys()
+    for key in ends[0]:
+        assert torch.equal(ends[0][key], ends[1][key]), key

@@ -162,6 +162,21 @@ def polyak_flat(target: torch.Tensor, source: torch.Tensor, tau: float) -> None:
         target.lerp_(source, tau)
 
 
+def weight_grad(out: torch.Tensor, h: torch.Tensor, dh: torch.Tensor) -> None:
+    """dW = h^T dh into ``out``, a (in, out) view (or (K, in, out) stacked), the product
+    formed with the wider of (in, out) as its rows: where they are few (an action head's 6,
+    an observation's 11) this build splits the sum over the minibatch between two threads,
+    and the thread count would change the numbers (a test checks it does not)."""
+    if out.shape[-2] >= out.shape[-1]:
+        a, b, target = h.mT, dh, out
+    else:
+        a, b, target = dh.mT, h, out.mT
+    if target.is_contiguous():
+        torch.matmul(a, b, out=target)
+    else:
+        target.copy_(torch.matmul(a, b))
+
+
 class Mlp:
     """Linear layers (out, in) with the activation between them, on views of a flat buffer."""
 
@@ -188,7 +203,7 @@ class Mlp:
         for i in range(len(self.layers) - 1, -1, -1):
             gw, gb = self.grads[i]
             h_in = hs[i][:rows]
-            torch.mm(dh.t(), h_in, out=gw)
+            weight_grad(gw.t(), h_in, dh)
             torch.sum(dh, 0, out=gb)
             if i > 0:
                 dh = activation_backward(torch.mm(dh, self.layers[i][0]), h_in, self.tanh)
@@ -223,7 +238,7 @@ class Stacked:
         dh = dq
         for i in range(len(self.layers) - 1, -1, -1):
             gw, gb = self.grads[i]
-            torch.bmm(hs[i].transpose(1, 2), dh, out=gw)
+            weight_grad(gw, hs[i], dh)
             torch.sum(dh, 1, keepdim=True, out=gb)
             if i > 0:
                 dh = activation_backward(torch.bmm(dh, self.layers[i][0].transpose(1, 2)),
