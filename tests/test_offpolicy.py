@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from rlfoundations import reference, train
-from rlfoundations.algos import DQN, SAC, TD3
+from rlfoundations.algos import DQN, SAC, TD3, offpolicy_fast
 from rlfoundations.checkpoint import CHECKPOINT_FILE, load
 from rlfoundations.cli import main
 from rlfoundations.evaluate import load_policy
@@ -345,6 +345,33 @@ def test_the_buffer_keeps_raw_observations_and_samples_them_normalized():
     trainer._close_envs()
 
 
+def test_weight_gradients_are_the_same_bit_for_bit_at_one_and_two_threads():
+    """``weight_grad`` at the narrow layers of the presets (11 or 17 observations in, 6
+    actions out, a critic's 1), in an MLP's (out, in) layout and the stacked critics'
+    (K, in, out): the same bytes at one and two threads (where dh^T h would differ)."""
+    g = torch.Generator().manual_seed(0)
+    before = torch.get_num_threads()
+    cases = []
+    for n_in, n_out in ((11, 256), (17, 400), (256, 6), (300, 6), (256, 12), (300, 1)):
+        h, dh = torch.randn(256, n_in, generator=g), torch.randn(256, n_out, generator=g)
+        cases.append((torch.empty(n_out, n_in).t(), h, dh))  # an nn.Linear's gradient
+        cases.append((torch.empty(2, n_in, n_out), h.expand(2, -1, -1), torch.stack([dh, -dh])))
+    results = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for out, h, dh in cases:
+                offpolicy_fast.weight_grad(out, h, dh)
+                results.append(out.clone())
+    finally:
+        torch.set_num_threads(before)
+    half = len(cases)
+    for (_, h, dh), one, two in zip(cases, results[:half], results[half:], strict=True):
+        torch.testing.assert_close(one, h.mT @ dh, rtol=1e-5, atol=1e-4)
+        assert torch.equal(one, two), tuple(one.shape)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("cls, env", [(SAC, "Hopper-v5"), (TD3, "HalfCheetah-v5")])
 def test_the_fast_step_is_the_same_bit_for_bit_at_one_and_two_threads(cls, env):
     """The thread chooser offers two threads only where the numbers do not change: the
@@ -357,8 +384,9 @@ def test_the_fast_step_is_the_same_bit_for_bit_at_one_and_two_threads(cls, env):
             torch.set_num_threads(threads)
             torch.manual_seed(0)
             agent = filled(agent_for(cls, env, True), np.random.default_rng(1))
+            agent.grad_steps = 1  # TD3: a step with the actor's
             torch.manual_seed(3)
-            steps(agent, 2)  # TD3: the second with the actor's step
+            steps(agent, 1)
             ends.append(learned_state(agent))
     finally:
         torch.set_num_threads(before)
