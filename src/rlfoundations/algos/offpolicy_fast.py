@@ -287,11 +287,11 @@ class MetricSums:
         self.seen = [False] * len(self.names)
 
 
-def _linears(modules: Sequence[nn.Module], tanh_act: type[nn.Module]) -> list[nn.Linear] | None:
+def _linears(modules: Sequence[nn.Module], act: type[nn.Module]) -> list[nn.Linear] | None:
     """The Linear layers of a chain Linear, act, Linear, ..., Linear (None: not that chain)."""
     out: list[nn.Linear] = []
     for i, m in enumerate(modules):
-        want = nn.Linear if i % 2 == 0 else tanh_act
+        want = nn.Linear if i % 2 == 0 else act
         if type(m) is not want:
             return None
         if isinstance(m, nn.Linear):
