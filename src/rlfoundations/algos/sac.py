@@ -84,7 +84,7 @@ class SAC(OffPolicyAlgorithm[SACSettings]):
         self.flat = {name: offpolicy_fast.flatten(m) for name, m in (
             ("policy", self.policy), ("q", self.q), ("q_target", self.q_target),
             ("log_alpha", self.log_alpha))}
-        """Each module's parameters, which are views of it (on either path)."""
+        """Each module's flat buffer, by name: its parameters are views of it (either path)."""
         self.fast_refused = offpolicy_fast.unsupported(self.policy, self.q)
         """Why the fast step does not compute these networks (None: it does)."""
 

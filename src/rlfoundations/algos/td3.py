@@ -49,7 +49,7 @@ class TD3(OffPolicyAlgorithm[TD3Settings]):
         self.flat = {name: offpolicy_fast.flatten(m) for name, m in (
             ("policy", self.policy), ("policy_target", self.policy_target), ("q", self.q),
             ("q_target", self.q_target))}
-        """Each module's parameters, which are views of it (on either path)."""
+        """Each module's flat buffer, by name: its parameters are views of it (either path)."""
         self.fast_refused = offpolicy_fast.unsupported(self.policy, self.q)
         """Why the fast step does not compute these networks (None: it does)."""
 
