@@ -49,11 +49,12 @@ def filled(agent, rng: np.random.Generator, n: int = 512):
     return agent
 
 
-def agent_for(cls, env: str, fast: bool):
+def agent_for(cls, env: str, fast: bool, **settings):
     obs_dim, act_dim = SHAPES[env]
     preset = builtin_presets(cls.name).get(env, {})
     s = cls.settings_type(env=env, fast_update=fast, buffer_size=1024,
-                          hidden=tuple(preset["hidden"]) if "hidden" in preset else None)
+                          hidden=tuple(preset["hidden"]) if "hidden" in preset else None,
+                          **settings)
     return cls(s, *spaces(obs_dim, act_dim), np.random.default_rng(0))
 
 
@@ -113,6 +114,21 @@ def test_fast_update_takes_the_reference_steps(cls, env):
     assert set(metrics[0]) == set(metrics[1]) >= {"q_loss", "actor_loss", "q_mean"}
     for key, value in metrics[1].items():
         assert metrics[0][key] == pytest.approx(value, rel=1e-4, abs=1e-5), key
+    assert_same_learning(*ends)
+
+
+@pytest.mark.parametrize("cls", [SAC, TD3])
+def test_clipped_gradient_norms_take_the_reference_steps(cls):
+    """With max_grad_norm each optimizer's gradient is scaled to that norm first, on the
+    flat buffer as clip_grad_norm_ does it over the parameters."""
+    ends = []
+    for fast in (True, False):
+        torch.manual_seed(0)
+        agent = filled(agent_for(cls, "Pendulum-v1", fast, max_grad_norm=0.05),
+                       np.random.default_rng(1))
+        torch.manual_seed(3)
+        steps(agent, 2)
+        ends.append(learned_state(agent))
     assert_same_learning(*ends)
 
 
