@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from rlfoundations import reference, train
-from rlfoundations.algos import DQN, SAC, TD3
+from rlfoundations.algos import DQN, SAC, TD3, offpolicy_fast
 from rlfoundations.checkpoint import CHECKPOINT_FILE, load
 from rlfoundations.cli import main
 from rlfoundations.evaluate import load_policy
@@ -49,11 +49,12 @@ def filled(agent, rng: np.random.Generator, n: int = 512):
     return agent
 
 
-def agent_for(cls, env: str, fast: bool):
+def agent_for(cls, env: str, fast: bool, **settings):
     obs_dim, act_dim = SHAPES[env]
     preset = builtin_presets(cls.name).get(env, {})
     s = cls.settings_type(env=env, fast_update=fast, buffer_size=1024,
-                          hidden=tuple(preset["hidden"]) if "hidden" in preset else None)
+                          hidden=tuple(preset["hidden"]) if "hidden" in preset else None,
+                          **settings)
     return cls(s, *spaces(obs_dim, act_dim), np.random.default_rng(0))
 
 
@@ -74,27 +75,101 @@ def test_twin_q_batched_is_the_critics_one_by_one():
     assert a.grad is not None and all(p.grad is None for p in q.parameters())
 
 
+def steps(agent, n: int) -> dict[str, float]:
+    """n gradient steps, as the off-policy path takes them; the metrics update() reports."""
+    for _ in range(n):
+        agent._add(agent.learn_step(agent.sample()))
+        agent.grad_steps += 1
+    return agent.update(None)
+
+
+def learned_state(agent) -> dict[str, torch.Tensor]:
+    """What a checkpoint holds of the learning: networks, targets, Adam's moments and steps."""
+    tensors, _ = agent.state_for_checkpoint()
+    return {k: v for k, v in tensors.items() if not k.startswith("replay.")}
+
+
+def assert_same_learning(fast: dict, ref: dict) -> None:
+    assert fast.keys() == ref.keys()
+    for key in fast:
+        torch.testing.assert_close(fast[key], ref[key], rtol=1e-4, atol=2e-5,
+                                   msg=lambda m, key=key: f"{key}: {m}")
+
+
 @pytest.mark.parametrize("cls", [SAC, TD3])
 @pytest.mark.parametrize("env", list(SHAPES))
 def test_fast_update_takes_the_reference_steps(cls, env):
-    """Three gradient steps from the same networks, minibatches and torch RNG: the fast path
-    and the autograd reference end at the same parameters (to float32 rounding)."""
-    ends = []
+    """Three gradient steps from the same networks, minibatches and torch RNG (TD3: the
+    second with the actor's step): the hand-written step and the autograd reference report the
+    same metrics and end at the same parameters, targets and Adam moments (to float32
+    rounding), on the preset's network shape."""
+    ends, metrics = [], []
     for fast in (True, False):
         torch.manual_seed(0)  # the same initial networks
         agent = filled(agent_for(cls, env, fast), np.random.default_rng(1))
+        assert agent.fast() is fast
         torch.manual_seed(3)
-        for _ in range(3):
-            agent.learn_step(agent.sample())
-            agent.grad_steps += 1
-        ends.append({k: v.detach().clone() for m in agent.modules().values()
-                     for k, v in m.state_dict().items()} | {
-            f"target.{k}": v.clone() for m in agent.targets().values()
-            for k, v in m.state_dict().items()})
-    assert ends[0].keys() == ends[1].keys()
-    for key in ends[0]:
-        torch.testing.assert_close(ends[0][key], ends[1][key], rtol=1e-4, atol=2e-5,
-                                   msg=lambda m, key=key: f"{key}: {m}")
+        metrics.append(steps(agent, 3))
+        ends.append(learned_state(agent))
+    assert set(metrics[0]) == set(metrics[1]) >= {"q_loss", "actor_loss", "q_mean"}
+    for key, value in metrics[1].items():
+        assert metrics[0][key] == pytest.approx(value, rel=1e-4, abs=1e-5), key
+    assert_same_learning(*ends)
+
+
+@pytest.mark.parametrize("cls", [SAC, TD3])
+def test_clipped_gradient_norms_take_the_reference_steps(cls):
+    """With max_grad_norm each optimizer's gradient is scaled to that norm first, on the
+    flat buffer as clip_grad_norm_ does it over the parameters."""
+    ends = []
+    for fast in (True, False):
+        torch.manual_seed(0)
+        agent = filled(agent_for(cls, "Pendulum-v1", fast, max_grad_norm=0.05),
+                       np.random.default_rng(1))
+        torch.manual_seed(3)
+        steps(agent, 2)
+        ends.append(learned_state(agent))
+    assert_same_learning(*ends)
+
+
+def test_a_clipped_log_sigma_takes_the_reference_step():
+    """Where log sigma is clipped to [LOG_STD_MIN, LOG_STD_MAX] (above, below, inside: one
+    action each) its gradient stops, on the hand-written path as through autograd's clamp."""
+    ends = []
+    for fast in (True, False):
+        torch.manual_seed(0)
+        agent = filled(agent_for(SAC, "Hopper-v5", fast), np.random.default_rng(1))
+        with torch.no_grad():
+            agent.policy.head.bias[3:] = torch.tensor([3.0, -25.0, 0.0])
+        torch.manual_seed(3)
+        steps(agent, 2)
+        ends.append(learned_state(agent))
+    assert_same_learning(*ends)
+
+
+@pytest.mark.parametrize("cls", [SAC, TD3])
+def test_the_two_paths_continue_each_other(cls):
+    """Fast, then the reference (the switch), a checkpoint loaded into a new agent, fast
+    again: the parameters and Adam's state of four reference steps; the numpy actor acts on
+    the parameters as they move (it views the flat buffer)."""
+    torch.manual_seed(0)
+    agent = filled(agent_for(cls, "Hopper-v5", True), np.random.default_rng(1))
+    torch.manual_seed(0)
+    again = agent_for(cls, "Hopper-v5", True)
+    torch.manual_seed(0)
+    ref = filled(agent_for(cls, "Hopper-v5", False), np.random.default_rng(1))
+    torch.manual_seed(3)
+    steps(ref, 4)
+    torch.manual_seed(3)
+    steps(agent, 1)
+    with reference.reference_paths():
+        steps(agent, 1)
+    again.load_checkpoint(*agent.state_for_checkpoint())
+    steps(again, 2)
+    assert again.fast_step is not None
+    assert_same_learning(learned_state(again), learned_state(ref))
+    first = next(iter(again.policy.parameters()))
+    assert np.shares_memory(again.actor.numpy[0][0], first.detach().numpy())
 
 
 def test_the_reference_switch_reaches_the_off_policy_update():
@@ -285,3 +360,53 @@ def test_the_buffer_keeps_raw_observations_and_samples_them_normalized():
     assert all(tuple(np.round(r, 5)) in rows for r in data["obs"].numpy())
     assert not np.allclose(normalized, raw)
     trainer._close_envs()
+
+
+def test_weight_gradients_are_the_same_bit_for_bit_at_one_and_two_threads():
+    """``weight_grad`` at the narrow layers of the presets (11 or 17 observations in, 6
+    actions out, a critic's 1), in an MLP's (out, in) layout and the stacked critics'
+    (K, in, out): the same bytes at one and two threads (where dh^T h would differ)."""
+    g = torch.Generator().manual_seed(0)
+    before = torch.get_num_threads()
+    cases = []
+    for n_in, n_out in ((11, 256), (17, 400), (256, 6), (300, 6), (256, 12), (300, 1)):
+        h, dh = torch.randn(256, n_in, generator=g), torch.randn(256, n_out, generator=g)
+        cases.append((torch.empty(n_out, n_in).t(), h, dh))  # an nn.Linear's gradient
+        cases.append((torch.empty(2, n_in, n_out), h.expand(2, -1, -1), torch.stack([dh, -dh])))
+    results = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for out, h, dh in cases:
+                offpolicy_fast.weight_grad(out, h, dh)
+                results.append(out.clone())
+    finally:
+        torch.set_num_threads(before)
+    half = len(cases)
+    for (_, h, dh), one, two in zip(cases, results[:half], results[half:], strict=True):
+        torch.testing.assert_close(one, h.mT @ dh, rtol=1e-5, atol=1e-4)
+        assert torch.equal(one, two), tuple(one.shape)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cls, env", [(SAC, "Hopper-v5"), (TD3, "HalfCheetah-v5")])
+def test_the_fast_step_is_the_same_bit_for_bit_at_one_and_two_threads(cls, env):
+    """The thread chooser offers two threads only where the numbers do not change: the
+    hand-written step's kernels keep that promise (at shapes where a narrow weight gradient,
+    11 observations or 6 actions, would split its sum between the threads)."""
+    ends = []
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            torch.manual_seed(0)
+            agent = filled(agent_for(cls, env, True), np.random.default_rng(1))
+            agent.grad_steps = 1  # TD3: a step with the actor's
+            torch.manual_seed(3)
+            steps(agent, 1)
+            ends.append(learned_state(agent))
+    finally:
+        torch.set_num_threads(before)
+    assert ends[0].keys() == ends[1].keys()
+    for key in ends[0]:
+        assert torch.equal(ends[0][key], ends[1][key]), key
