@@ -2,6 +2,7 @@
 preset on new seeds, and what does the tuner itself cost?
 
     python benchmarks/tune.py run [--env Pendulum-v1] [--minutes 60] [--out build/tune-bench]
+                                  [--tune-only]
         1. rlf tune ppo on the env at the preset's budget, TPE + median pruner, one seed per
            trial (0), until --minutes have passed (no new trial after that);
         2. the best trial's best.json and the shipped preset, each trained on 5 new seeds
@@ -11,9 +12,14 @@ preset on new seeds, and what does the tuner itself cost?
            stratified bootstrap 95% interval, P(tuned > shipped), the IQMs;
         4. the tuner's time (sampling, pruning, storage: tune.json) against the trials'
            training time.
-        Everything lands in --out; results.json holds the figures.
+        Everything lands in --out; results.json holds the figures (--tune-only: step 1
+        alone, its summary with the tuner's time printed and in --out/tune/tune.json).
     python benchmarks/tune.py evaluate [--env ...] [--out ...]
         Steps 2 to 4 alone, on the tune in --out (one stopped early: its trials so far).
+    python benchmarks/tune.py seeds --best BEST.json [--seeds 1000-1009] [--out ...]
+        Step 2 alone on given settings: BEST.json and the shipped preset on those seeds, into
+        --out/tuned and --out/shipped (the runs the notebook's report reads), models and
+        checkpoints left out.
     python benchmarks/tune.py random-scores
         The mean return of uniformly random actions over 100 episodes per env (the "random"
         column of rlfoundations/presets/reference_scores.json).
@@ -69,7 +75,7 @@ def _settings(env: str, out: Path, workers: int, trials: int, minutes: float,
 
 
 def run(env: str, minutes: float, out: Path, workers: int, trials: int,
-        budget: int | None = None) -> dict:
+        budget: int | None = None, evaluate_after: bool = True) -> dict:
     from rlfoundations.experiments.tune import tune
 
     s = _settings(env, out, workers, trials, minutes, budget)
@@ -77,7 +83,11 @@ def run(env: str, minutes: float, out: Path, workers: int, trials: int,
     summary = tune(s, progress=False)
     tune_s = time.perf_counter() - t0
     print(json.dumps({k: summary[k] for k in ("trials", "states", "best_value",
-                                              "tuner_overhead")}), flush=True)
+                                              "tuner_overhead", "tuner_driver_s",
+                                              "tuner_worker_s", "trials_train_wall_s")}),
+          flush=True)
+    if not evaluate_after:
+        return summary
     return evaluate(s, out, summary, tune_s, minutes)
 
 
@@ -130,6 +140,37 @@ def evaluate(s, out: Path, summary: dict | None = None, tune_s: float = float("n
     return results
 
 
+def seeds(env: str, best: Path, seed_range: range, out: Path, workers: int,
+          budget: int | None = None) -> None:
+    """best.json and the shipped preset trained on ``seed_range``, then only their small
+    files (progress.csv, summary.json, config.json) kept: what a report reads."""
+    import shutil
+
+    from rlfoundations.experiments.sweep import make_jobs, run_jobs
+    from rlfoundations.settings import PPOSettings, load_preset
+
+    budget = budget or int(load_preset(PPOSettings, env, None).get("total_timesteps",
+                                                                   100_000))
+    evaluation = {"eval_every": max(1, budget // 10), "eval_episodes": 20,
+                  "total_timesteps": budget}
+    jobs = (make_jobs("ppo", [{}], seed_range, out / "tuned",
+                      {"env": env, "preset": str(best), **evaluation})
+            + make_jobs("ppo", [{}], seed_range, out / "shipped", {"env": env, **evaluation}))
+    t0 = time.perf_counter()
+    run_jobs(jobs, out, workers, progress=False)
+    print(f"{len(jobs)} runs in {time.perf_counter() - t0:.0f} s", flush=True)
+    keep = {"progress.csv", "summary.json", "config.json"}
+    for job in jobs:
+        for f in Path(job.run_dir).iterdir():
+            if f.name not in keep:
+                shutil.rmtree(f) if f.is_dir() else f.unlink()
+
+
+def _seed_range(text: str) -> range:
+    first, _, last = text.partition("-")
+    return range(int(first), int(last or first) + 1)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -141,6 +182,8 @@ def main() -> None:
     r.add_argument("--out", type=Path, default=Path("build/tune-bench"))
     r.add_argument("--budget", type=int, default=None, help="env steps per run (default: "
                    "the preset's)")
+    r.add_argument("--tune-only", action="store_true", help="step 1 and its overhead "
+                   "alone (no new seeds)")
     e = sub.add_parser("evaluate", help="steps 2-4 on the tune already in --out")
     e.add_argument("--env", default="Pendulum-v1")
     e.add_argument("--workers", type=int, default=2)
@@ -148,13 +191,23 @@ def main() -> None:
     e.add_argument("--budget", type=int, default=None)
     e.add_argument("--trials", type=int, default=1000)
     e.add_argument("--minutes", type=float, default=60.0)
+    d = sub.add_parser("seeds", help="best.json and the shipped preset on new seeds")
+    d.add_argument("--env", default="Pendulum-v1")
+    d.add_argument("--best", type=Path, required=True)
+    d.add_argument("--seeds", type=_seed_range, default=range(1000, 1010),
+                   help="FIRST-LAST (default 1000-1009)")
+    d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--out", type=Path, default=Path("build/tune-seeds"))
+    d.add_argument("--budget", type=int, default=None)
     s = sub.add_parser("random-scores")
     s.add_argument("--envs", nargs="+", default=[
         "CartPole-v1", "Acrobot-v1", "MountainCar-v0", "Pendulum-v1", "HalfCheetah-v5",
         "Hopper-v5", "Walker2d-v5", "Swimmer-v5", "Ant-v5"])
     a = p.parse_args()
     if a.cmd == "run":
-        run(a.env, a.minutes, a.out, a.workers, a.trials, a.budget)
+        run(a.env, a.minutes, a.out, a.workers, a.trials, a.budget, not a.tune_only)
+    elif a.cmd == "seeds":
+        seeds(a.env, a.best, a.seeds, a.out, a.workers, a.budget)
     elif a.cmd == "evaluate":
         evaluate(_settings(a.env, a.out, a.workers, a.trials, a.minutes, a.budget), a.out,
                  minutes=a.minutes)

@@ -206,7 +206,7 @@ def test_a_killed_tune_resumes_with_no_lost_and_no_repeated_trial(tmp_path, caps
 def test_tune_on_a_ray_cluster(cluster, tmp_path):  # noqa: F811
     """Against a real local Ray cluster started from another folder: every trial's run
     lands under the driver's --out."""
-    head, address = cluster
+    head, address, _ = cluster
     driver = tmp_path / "B"
     driver.mkdir()
     s = TuneSettings(algo="ppo", env="CartPole-v1", trials=2, budget=1024, eval_every=512,

@@ -248,13 +248,54 @@ _STORAGES: dict[str, Any] = {}  # one per process and file: opening one checks t
 
 
 def _storage(url: str):
+    """The study's SQLite file, opened once per process. A long busy timeout: the workers
+    and the driver write to one file. Where the file is in WAL mode (a local tune's, set by
+    the driver: ``journal``), a commit does not wait for the disk (synchronous=NORMAL): a
+    killed process loses nothing, a power cut at most the last commits, never the file."""
     import optuna
+    from sqlalchemy import event
 
     if url not in _STORAGES:
-        # a long busy timeout: the workers and the driver write to one SQLite file
-        _STORAGES[url] = optuna.storages.RDBStorage(
-            url, engine_kwargs={"connect_args": {"timeout": 60}})
+        storage = optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": 60}})
+
+        @event.listens_for(storage.engine, "connect")
+        def _sync(conn, record) -> None:
+            if conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal":
+                conn.execute("PRAGMA synchronous=NORMAL")
+
+        storage.engine.dispose()  # the connection that checked the schema: without it
+        _STORAGES[url] = storage
     return _STORAGES[url]
+
+
+def journal(url: str, wal: bool) -> None:
+    """The study file's journal: WAL (commits without a wait for the disk; every process on
+    one machine) or SQLite's default rollback journal (also on a file system shared by
+    several machines, where WAL is unsafe: a Ray cluster's)."""
+    import sqlite3
+
+    conn = sqlite3.connect(url.removeprefix("sqlite:///"), timeout=60)
+    try:
+        conn.execute(f"PRAGMA journal_mode={'WAL' if wal else 'DELETE'}")
+    finally:
+        conn.close()
+
+
+_STUDIES: dict[tuple, Any] = {}  # one per worker process and tune
+
+
+def _study(db: str, pruner: str, evaluations: int):
+    """The study as a worker sees it, loaded once per process: Optuna's cache of finished
+    trials then lives as long as the worker, so the pruner's read of every trial fetches only
+    the trials that are new or were running (a study loaded per trial reads them all)."""
+    import optuna
+
+    key = (db, pruner, evaluations)
+    if key not in _STUDIES:
+        _quiet_optuna()
+        _STUDIES[key] = optuna.load_study(study_name=STUDY_NAME, storage=_storage(_url(db)),
+                                          pruner=make_pruner(pruner, evaluations))
+    return _STUDIES[key]
 
 
 def _quiet_optuna() -> None:
@@ -293,10 +334,8 @@ class Reporter:
         if not Path(self.db).is_file():  # a Ray node that does not see the driver's folder
             return
         if self._trial is None:
-            _quiet_optuna()
-            study = optuna.load_study(study_name=STUDY_NAME, storage=_storage(_url(self.db)),
-                                      pruner=make_pruner(self.pruner, self.evaluations))
-            self._trial = optuna.trial.Trial(study, self.trial_id)
+            self._trial = optuna.trial.Trial(_study(self.db, self.pruner, self.evaluations),
+                                             self.trial_id)
         trial = self._trial
         storage = trial.study._storage
         # the scheduled evaluation just passed: the same step in every trial
@@ -356,6 +395,7 @@ class Tuner:
         make_pruner(s.pruner, self.evaluations)  # a bad name fails here, before anything runs
         self.out.mkdir(parents=True, exist_ok=True)
         self.db = self.out / "study.db"
+        journal(_url(self.db), wal=s.backend == "local")
         self.storage = _storage(_url(self.db))
         self.study = optuna.create_study(study_name=STUDY_NAME, storage=self.storage,
                                          direction="maximize", load_if_exists=True)
