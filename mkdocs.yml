@@ -104,6 +104,7 @@ nav:
       - notebooks/05-gaussian-policy-pendulum.ipynb
       - notebooks/06-rlhf-miniature.ipynb
       - notebooks/07-td-learning.ipynb
+      - notebooks/08-tune-and-report.ipynb
   - Guides:
       - Tabular MDPs: mdp.md
       - Tabular TD learning: td.md

@@ -284,18 +284,13 @@ def report(paths: Sequence[str], last: int = 1, reps: int = 2000, baseline: str 
     return out
 
 
-def profile_plot(r: Report, path: str | Path) -> None:
-    """Performance profiles with their 95% bands."""
-    import io
+def profile_figure(r: Report):
+    """The performance profiles with their 95% bands, as a matplotlib Figure (shown as is
+    in a notebook; no pyplot, so the caller's backend is left as it is)."""
+    from matplotlib.figure import Figure
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from rlfoundations.runs import atomic_write
-
-    fig, ax = plt.subplots(figsize=(6, 3.8))
+    fig = Figure(figsize=(6, 3.8))
+    ax = fig.subplots()
     for i, (name, (pt, lo, hi)) in enumerate(r.profiles.items()):
         ax.plot(r.profile_taus, pt, color=f"C{i}", label=name)
         ax.fill_between(r.profile_taus, lo, hi, color=f"C{i}", alpha=0.2)
@@ -304,7 +299,15 @@ def profile_plot(r: Report, path: str | Path) -> None:
     ax.set_title(f"performance profiles ({', '.join(r.envs)})", fontsize=9)
     ax.legend()
     fig.tight_layout()
+    return fig
+
+
+def profile_plot(r: Report, path: str | Path) -> None:
+    """The performance profiles written to ``path`` (PNG)."""
+    import io
+
+    from rlfoundations.runs import atomic_write
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
+    profile_figure(r).savefig(buf, format="png", dpi=100)
     atomic_write(path, buf.getvalue())

@@ -695,17 +695,15 @@ def history_plot(study, path: Path, title: str) -> None:
     trial at the last evaluation it reported."""
     import io
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend is left as it is
 
     trials = [t for t in study.get_trials(deepcopy=False) if t.value is not None]
     done = [t for t in trials if t.state.name == "COMPLETE"]
     pruned = [t for t in trials if t.state.name == "PRUNED"]
     if not trials:
         return
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.subplots()
     if pruned:
         ax.scatter([t.number for t in pruned], [t.value for t in pruned], s=10, marker="x",
                    color="0.6", label="pruned (its last evaluation)")
@@ -721,7 +719,6 @@ def history_plot(study, path: Path, title: str) -> None:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
     atomic_write(path, buf.getvalue())
 
 
