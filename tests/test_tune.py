@@ -8,6 +8,7 @@ import csv
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -80,6 +81,9 @@ def test_a_trial_is_the_envs_preset_with_sampled_values(tmp_path):
                                seeds=2, out=str(tmp_path / "t")))
     jobs = tuner.more()
     assert [j.seed for j in jobs] == [0, 1] and jobs[1].run_dir.endswith("trial0000/seed1")
+    # a local tune's study file: WAL (commits without waiting for the disk)
+    with sqlite3.connect(tmp_path / "t" / "study.db") as conn:
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     settings = settings_for("ppo", **jobs[0].as_kwargs())
     assert settings.env == "Pendulum-v1" and settings.total_timesteps == 20_000
     assert settings.eval_every == 2_000
@@ -129,6 +133,37 @@ def test_the_pruner_stops_the_run_at_that_evaluation(tmp_path):
     study.tell(trial, state=optuna.trial.TrialState.PRUNED)
     with pytest.raises(optuna.TrialPruned):
         other(512, 0.0)
+
+
+def test_a_worker_loads_the_study_once_and_sees_the_trials_told_since(tmp_path):
+    """The reporters of one worker's trials share one loaded study (Optuna's cache of the
+    finished trials lives as long as the worker), and it still sees the trials finished
+    after it was loaded: the fifth complete trial lets the median pruner start."""
+    from rlfoundations.experiments.tune import _storage, _url
+
+    db = tmp_path / "study.db"
+    study = optuna.create_study(study_name=STUDY_NAME, storage=_storage(_url(db)),
+                                direction="maximize")
+
+    def finished():
+        study.add_trial(optuna.trial.create_trial(
+            value=500.0, intermediate_values={k: 500.0 for k in range(1, 9)}))
+
+    def reporter(trial):
+        return Reporter(str(db), trial._trial_id, "median", evaluations=8, eval_every=256,
+                        seed=0, watch=True)
+
+    for _ in range(4):
+        finished()
+    first = reporter(study.ask())
+    first(256, 0.0)
+    first(512, 0.0)  # past the warm-up, but 4 complete trials: not pruned
+    finished()
+    second = reporter(study.ask())
+    second(256, 0.0)
+    with pytest.raises(optuna.TrialPruned):
+        second(512, 0.0)
+    assert second._trial.study is first._trial.study
 
 
 def _rlf(args: list[str], cwd: Path) -> subprocess.Popen:
