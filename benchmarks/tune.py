@@ -20,6 +20,11 @@ preset on new seeds, and what does the tuner itself cost?
         Step 2 alone on given settings: BEST.json and the shipped preset on those seeds, into
         --out/tuned and --out/shipped (the runs the notebook's report reads), models and
         checkpoints left out.
+    python benchmarks/tune.py overhead [--finished 150] [--trials 20]
+        The tuner's own time a trial, no training: a study of --finished finished trials
+        (30% complete with 10 evaluations, the rest pruned after 3 or 4), then --trials more,
+        each asked and told by the driver (its PPO Pendulum-v1 search space) and reported
+        by a worker's reporter 4 times, in one process; seconds a trial, driver and worker.
     python benchmarks/tune.py random-scores
         The mean return of uniformly random actions over 100 episodes per env (the "random"
         column of rlfoundations/presets/reference_scores.json).
@@ -166,6 +171,54 @@ def seeds(env: str, best: Path, seed_range: range, out: Path, workers: int,
                 shutil.rmtree(f) if f.is_dir() else f.unlink()
 
 
+def overhead(finished: int, trials: int, out: Path) -> dict:
+    import random
+    import shutil
+
+    import optuna
+
+    from rlfoundations.experiments.tune import Tuner, TuneSettings, _suggest
+
+    shutil.rmtree(out, ignore_errors=True)
+    s = TuneSettings(algo="ppo", env="Pendulum-v1", trials=10**6, budget=100_000,
+                     eval_every=10_000, eval_episodes=20, workers=2, out=str(out))
+    tuner = Tuner(s)
+    rng = random.Random(0)
+    states = optuna.trial.TrialState
+    for _ in range(finished):
+        trial = tuner.study.ask()
+        trial.set_user_attr("settings", {k: _suggest(trial, k, spec)
+                                         for k, spec in tuner.space.items()})
+        n = 10 if rng.random() < 0.3 else rng.choice([3, 4])
+        for step in range(1, n + 1):
+            trial.report(-1000 + 800 * rng.random(), step)
+        if n == 10:
+            tuner.study.tell(trial, -500 + 300 * rng.random())
+        else:
+            tuner.study.tell(trial, state=states.PRUNED)
+    driver = worker = 0.0
+    for _ in range(trials):
+        t0 = time.perf_counter()
+        job = tuner.more()[0]
+        driver += time.perf_counter() - t0
+        for step in range(1, 5):  # a trial pruned at its 4th evaluation at the latest
+            try:
+                job.on_eval(step * 10_000, -900.0 + step)
+            except optuna.TrialPruned:
+                break
+        worker += job.on_eval.seconds
+        t0 = time.perf_counter()
+        tuner.done(job, {"error": "TrialPruned: benchmark", "run_dir": job.run_dir,
+                         "train_wall_s": 30.0})
+        driver += time.perf_counter() - t0
+    result = {"finished": finished, "trials": trials,
+              "driver_s_per_trial": round(driver / trials, 4),
+              "worker_s_per_trial": round(worker / trials, 4),
+              "load_avg_1m": os.getloadavg()[0]}
+    print(json.dumps(result), flush=True)
+    return result
+
+
 def _seed_range(text: str) -> range:
     first, _, last = text.partition("-")
     return range(int(first), int(last or first) + 1)
@@ -199,6 +252,10 @@ def main() -> None:
     d.add_argument("--workers", type=int, default=2)
     d.add_argument("--out", type=Path, default=Path("build/tune-seeds"))
     d.add_argument("--budget", type=int, default=None)
+    o = sub.add_parser("overhead", help="the tuner's time a trial, without training")
+    o.add_argument("--finished", type=int, default=150)
+    o.add_argument("--trials", type=int, default=20)
+    o.add_argument("--out", type=Path, default=Path("build/tune-overhead"))
     s = sub.add_parser("random-scores")
     s.add_argument("--envs", nargs="+", default=[
         "CartPole-v1", "Acrobot-v1", "MountainCar-v0", "Pendulum-v1", "HalfCheetah-v5",
@@ -206,6 +263,8 @@ def main() -> None:
     a = p.parse_args()
     if a.cmd == "run":
         run(a.env, a.minutes, a.out, a.workers, a.trials, a.budget, not a.tune_only)
+    elif a.cmd == "overhead":
+        overhead(a.finished, a.trials, a.out)
     elif a.cmd == "seeds":
         seeds(a.env, a.best, a.seeds, a.out, a.workers, a.budget)
     elif a.cmd == "evaluate":
