@@ -39,6 +39,18 @@ def test_it_alternates_then_keeps_the_faster_and_probes_the_other_again():
     assert Counter(first + middle + later) == {1: 10, 2: 8}
 
 
+def test_probes_of_a_much_slower_count_stop_early_and_come_less_often():
+    """On a loaded machine two threads can be 20x slower: a re-probe stops at its first
+    timing, and each probe that changes nothing doubles the wait (up to 16x); a count that
+    becomes faster is still found."""
+    chooser = ThreadChooser(AUTO, probes=3, probe_every=10, cores=2)
+    chosen = drive(chooser, {1: 1.0, 2: 20.0}, 1000)
+    # the start: 4 of each (one warm-up); then 1 a probe at 10, 20, 40, 80, 160, 160, ...
+    assert 4 + 5 <= chosen.count(2) <= 4 + 12  # every 10 choices, 3 each: about 300
+    later = drive(chooser, {1: 1.0, 2: 0.3}, 200)
+    assert later[-50:] == [2] * 50
+
+
 def test_a_fixed_count_or_one_core_leaves_nothing_to_choose():
     assert set(drive(ThreadChooser(3), {3: 1.0}, 5)) == {3}
     assert ThreadChooser(3).between_updates == 3

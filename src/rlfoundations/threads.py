@@ -99,6 +99,8 @@ class ThreadChooser:
         self.probes, self.probe_every, self.margin = probes, probe_every, margin
         self.times: dict[int, deque[float]] = {n: deque(maxlen=probes) for n in self.options}
         self._chosen = 0
+        self._interval = probe_every  # choices until the next probe (doubles, see _next)
+        self._probed_for: int | None = None  # the choice when the last probe began
         self._current: int | None = None
         self._warm: set[int] = set()
         self.used: dict[str, int] = {}
@@ -126,17 +128,32 @@ class ThreadChooser:
     def _next(self) -> int:
         if len(self.options) == 1:
             return self.options[0]
-        under = [n for n in self.options if len(self.times[n]) < self.probes]
+        under = [n for n in self.options if len(self.times[n]) < self.probes
+                 and not self._hopeless(n)]
         if under:  # timed too few times since the start or the last probe: the least timed
             # (its warm-up update counted), so the first updates alternate
             return min(under, key=lambda n: (len(self.times[n]) + (n in self._warm), n))
         best = self._faster()
         self._chosen += 1
-        if self._chosen % self.probe_every == 0:
+        if self._chosen >= self._interval:
+            # a probe that changed nothing doubles the wait for the next one (up to 16x):
+            # on a loaded machine two threads can be 20x slower, and each probe pays that
+            same = best == self._probed_for
+            self._interval = min(2 * self._interval, 16 * self.probe_every) if same \
+                else self.probe_every
+            self._chosen, self._probed_for = 0, best
             for n in self.options:
                 if n != best:
                     self.times[n].clear()  # time it again from the next update on
         return best
+
+    def _hopeless(self, n: int) -> bool:
+        """A re-probe of ``n`` stops at its first timing when that is over twice the
+        current choice's median: more of them would only cost more."""
+        current = self._current
+        return (current is not None and current != n and len(self.times[n]) > 0
+                and len(self.times[current]) > 0
+                and min(self.times[n]) > 2.0 * statistics.median(self.times[current]))
 
     def _faster(self) -> int:
         """The count with the least median time; the current one stays unless another is
