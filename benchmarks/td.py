@@ -5,6 +5,7 @@ the episodes each control algorithm's preset needs on FrozenLake 8x8 and Taxi.
                                   [--repeats 3]
     python benchmarks/td.py budgets [--runs 100] [--mdps frozenlake8x8 taxi]
                                     [--algos sarsa ...] [--checks 20] [--seed 0]
+    python benchmarks/td.py eps-bias [--mdps frozenlake8x8 taxi] [--eps 0.3 0.1 0.05]
 
 ``speed``: Q-learning on CliffWalking (epsilon 0.1, alpha 0.5, gamma 1), 1,000 runs of 500
 episodes each through ``rlfoundations.td.learn_q``, against the loop that Gymnasium's
@@ -19,6 +20,12 @@ td.json``, gamma 0.99 as the built-in MDPs have it) for the preset's budget of e
 ``--checks`` times along the budget. Printed per algorithm: the fraction of runs within 1%
 of V* at the budget, the first check at which at least 95% were, and the median regret in
 percent of V*. soft-q's greedy policy is compared with the hard V* as the others'.
+
+``eps-bias``: exact, no sampling: the fixed point that Expected SARSA reaches at a constant
+epsilon, Q = R + gamma P sum_a' pi_eps(a'|s') Q(s', a') with pi_eps epsilon-greedy around
+argmax Q itself (iterated to 1e-12), and how far its greedy policy's value at the start is
+short of V*: the lowest floor of epsilon an on-policy learner may keep and still be judged
+within 1%.
 """
 
 from __future__ import annotations
@@ -125,6 +132,35 @@ def budgets(args) -> None:
     print("\n".join(rows))
 
 
+def eps_bias(args) -> None:
+    from rlfoundations.mdp.examples import make
+    from rlfoundations.td.exact import greedy_values, optimal_q
+
+    for name in args.mdps:
+        mdp = make(name)
+        _, v_star = optimal_q(mdp)
+        avail = mdp.q_mask
+        ends = mdp.terminal | mdp.absorbing
+        start = mdp.initial * ~ends
+        start = start / start.sum()
+        R = np.where(avail, mdp.R, 0.0)
+        for eps in args.eps:
+            Q = np.where(avail, 0.0, -np.inf)
+            for _ in range(100_000):
+                best = Q == Q.max(1, keepdims=True)
+                pi = ((1 - eps) * best / best.sum(1, keepdims=True)
+                      + eps * avail / avail.sum(1, keepdims=True))
+                V = np.where(ends, 0.0, (pi * np.where(avail, Q, 0.0)).sum(1))
+                new = np.where(avail, R + mdp.gamma * (mdp.P @ V).reshape(mdp.S, mdp.A),
+                               -np.inf)
+                gap = np.abs(np.where(avail, new - Q, 0.0)).max()
+                Q = new
+                if gap < 1e-12:
+                    break
+            v = greedy_values(mdp, Q.argmax(1)[None])[0] @ start
+            print(f"| {name} | {eps:g} | {100 * (v_star - v) / abs(v_star):.3f} |", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -139,8 +175,12 @@ def main() -> None:
     bp.add_argument("--algos", nargs="+", default=None)
     bp.add_argument("--checks", type=int, default=20)
     bp.add_argument("--seed", type=int, default=0)
+    ep = sub.add_parser("eps-bias", help="exact: the greedy policy of Expected SARSA's "
+                        "fixed point at a constant epsilon, against V*")
+    ep.add_argument("--mdps", nargs="+", default=["frozenlake8x8", "taxi"])
+    ep.add_argument("--eps", nargs="+", type=float, default=[0.7, 0.5, 0.3, 0.2, 0.1, 0.05])
     args = p.parse_args()
-    speed(args) if args.what == "speed" else budgets(args)
+    {"speed": speed, "budgets": budgets, "eps-bias": eps_bias}[args.what](args)
 
 
 if __name__ == "__main__":
