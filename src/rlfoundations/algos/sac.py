@@ -41,8 +41,8 @@ import numpy as np
 import torch
 from torch import nn
 
+import rlfoundations.algos.offpolicy_fast as offpolicy_fast
 from rlfoundations import reference
-from rlfoundations.algos import offpolicy_fast
 from rlfoundations.algos.offpolicy import OffPolicyAlgorithm, frozen_copy, polyak
 from rlfoundations.qnets import (
     SquashedActor,
