@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from rlfoundations import reference
 from rlfoundations.algos.base import adam, grad_norm, settings_from_parameter
 from rlfoundations.checkpoint import load_state_tensors, state_tensors
 from rlfoundations.memory import check_fits
@@ -130,6 +131,32 @@ class OffPolicyAlgorithm(Generic[SettingsT]):
     def learn_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
         """One gradient step on a minibatch; its metrics."""
         raise NotImplementedError
+
+    def reference_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The autograd step (where the algorithm also has a hand-written one)."""
+        raise NotImplementedError
+
+    fast_refused: str | None = "no hand-written step"
+    """Why the hand-written step cannot take this run (None: it can; SAC and TD3 say)."""
+
+    def fast(self) -> bool:
+        """Whether gradient steps take the hand-written path: asked for (``fast_update``),
+        possible (``fast_refused``) and not overridden by the library's reference switch."""
+        return (self.s.fast_update and self.fast_refused is None
+                and not reference.forced())
+
+    def fast_or_reference_step(self, data: dict[str, torch.Tensor], step_type: Any,
+                               flag: bool) -> dict[str, float]:
+        """One gradient step: by ``step_type(self)`` (made at the first; ``flag`` its
+        step's due-flag; metrics summed in its tensor) where ``fast()``, else
+        ``reference_step``, with Adam's state handed over between the two."""
+        if self.fast():
+            if self.fast_step is None:
+                self.fast_step = step_type(self)
+            self.fast_step.step(data, flag)
+            return {}
+        self.leave_fast_path()
+        return self.reference_step(data)
 
     def targets(self) -> dict[str, nn.Module]:
         """The target networks, by name (saved in checkpoints only)."""

@@ -42,7 +42,6 @@ import torch
 from torch import nn
 
 import rlfoundations.algos.offpolicy_fast as offpolicy_fast
-from rlfoundations import reference
 from rlfoundations.algos.offpolicy import OffPolicyAlgorithm, frozen_copy, polyak
 from rlfoundations.qnets import (
     SquashedActor,
@@ -108,10 +107,6 @@ class SAC(OffPolicyAlgorithm[SACSettings]):
     """The autograd step with the critics as one batched product (the earlier fast path,
     which ``benchmarks/offpolicy_update.py`` times beside the others); False: one by one."""
 
-    def fast(self) -> bool:
-        return (self.s.fast_update and self.fast_refused is None
-                and not reference.forced())
-
     def critics(self, q: TwinQ, obs: torch.Tensor, actions: torch.Tensor,
                 detach_params: bool = False) -> torch.Tensor:
         """Q_k(s, a), (K, B), for the autograd step: one by one (or batched)."""
@@ -120,13 +115,8 @@ class SAC(OffPolicyAlgorithm[SACSettings]):
         return q.forward_reference(obs, actions)
 
     def learn_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
-        if self.fast():  # the metrics are summed in fast_step.metrics
-            if self.fast_step is None:
-                self.fast_step = offpolicy_fast.SACStep(self)
-            self.fast_step.step(data, (self.grad_steps + 1) % self.s.target_update_interval == 0)
-            return {}
-        self.leave_fast_path()
-        return self.reference_step(data)
+        targets_due = (self.grad_steps + 1) % self.s.target_update_interval == 0
+        return self.fast_or_reference_step(data, offpolicy_fast.SACStep, targets_due)
 
     def reference_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
         """The autograd step (the module docstring's order)."""

@@ -26,7 +26,6 @@ import torch
 from torch import nn
 
 import rlfoundations.algos.offpolicy_fast as offpolicy_fast
-from rlfoundations import reference
 from rlfoundations.algos.offpolicy import OffPolicyAlgorithm, frozen_copy, polyak
 from rlfoundations.qnets import DeterministicPolicy, NoisyActor, TwinQ, policy_hidden, unit_box
 from rlfoundations.settings import TD3Settings
@@ -72,18 +71,9 @@ class TD3(OffPolicyAlgorithm[TD3Settings]):
     """The autograd step with the critics as one batched product (the earlier fast path,
     which ``benchmarks/offpolicy_update.py`` times beside the others); False: one by one."""
 
-    def fast(self) -> bool:
-        return (self.s.fast_update and self.fast_refused is None
-                and not reference.forced())
-
     def learn_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
-        if self.fast():  # the metrics are summed in fast_step.metrics
-            if self.fast_step is None:
-                self.fast_step = offpolicy_fast.TD3Step(self)
-            self.fast_step.step(data, (self.grad_steps + 1) % self.s.policy_delay == 0)
-            return {}
-        self.leave_fast_path()
-        return self.reference_step(data)
+        actor_due = (self.grad_steps + 1) % self.s.policy_delay == 0
+        return self.fast_or_reference_step(data, offpolicy_fast.TD3Step, actor_due)
 
     def reference_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
         """The autograd step (the module docstring's order)."""
