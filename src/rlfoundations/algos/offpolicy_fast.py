@@ -343,6 +343,25 @@ class _Fast:
         for flat in self.flats.values():
             flat.adam_loaded = False
 
+    critic: Stacked
+    max_norm: float | None
+
+    def critic_step(self, x: torch.Tensor, obs: torch.Tensor, actions: torch.Tensor,
+                    y: torch.Tensor, c: float, opt: torch.optim.Optimizer
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The critics' step on L_Q = c sum_k mean_i (Q_k(s_i, a_i) - y_i)^2 (SAC: c = 1/2,
+        TD3: c = 1), dL_Q/dQ_k = 2 c (Q_k - y) / B; (L_Q, mean Q). ``x`` the input
+        workspace."""
+        b = y.shape[0]
+        hq = self.critic.forward(_cat(x, obs, actions))
+        q = hq[-1]
+        diff = q.squeeze(-1) - y
+        q_loss = diff.square().sum().mul_(c / b)
+        q_mean = q.mean()
+        self.critic.backward_params(hq, diff.mul_(2.0 * c / b).unsqueeze(-1))
+        self.flats["critic"].adam(opt, self.max_norm)
+        return q_loss, q_mean
+
 
 def _cat(out: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
     n = left.shape[1]
@@ -421,14 +440,9 @@ class SACStep(_Fast):
         qn = self.target.forward(_cat(ws["x"], next_obs, act[b:]))[-1].squeeze(-1)
         next_q = qn.amin(0) if qn.shape[0] > 2 else torch.minimum(qn[0], qn[1])
         y = data["rewards"] + data["discounts"] * data["not_done"] * (next_q - alpha * next_logp)
-        # the critics: dL_Q/dQ_k = (Q_k - y) / B
-        hq = self.critic.forward(_cat(ws["x"], obs, data["actions"]))
-        q = hq[-1]
-        diff = q.squeeze(-1) - y
-        q_loss = diff.square().sum().mul_(0.5 / b)
-        q_mean = q.mean()
-        self.critic.backward_params(hq, diff.mul_(1.0 / b).unsqueeze(-1))
-        self.flats["critic"].adam(opts["critic"], self.max_norm)
+        # the critics: L_Q = 1/2 sum_k mean (Q_k - y)^2
+        q_loss, q_mean = self.critic_step(ws["x"], obs, data["actions"], y, 0.5,
+                                          opts["critic"])
         # the actor: L_pi = mean(alpha log pi - min_k Q_k(s, a)), through the updated critics
         a1 = act[:b]
         hp = self.critic.forward(_cat(ws["x"], obs, a1))
@@ -483,14 +497,8 @@ class TD3Step(_Fast):
         qn = self.target.forward(_cat(x, next_obs, next_a))[-1].squeeze(-1)
         next_q = qn.amin(0) if qn.shape[0] > 2 else torch.minimum(qn[0], qn[1])
         y = data["rewards"] + data["discounts"] * data["not_done"] * next_q
-        # the critics: dL_Q/dQ_k = 2 (Q_k - y) / B
-        hq = self.critic.forward(_cat(x, obs, data["actions"]))
-        q = hq[-1]
-        diff = q.squeeze(-1) - y
-        q_loss = diff.square().sum().mul_(1.0 / b)
-        q_mean = q.mean()
-        self.critic.backward_params(hq, diff.mul_(2.0 / b).unsqueeze(-1))
-        self.flats["critic"].adam(opts["critic"], self.max_norm)
+        # the critics: L_Q = sum_k mean (Q_k - y)^2
+        q_loss, q_mean = self.critic_step(x, obs, data["actions"], y, 1.0, opts["critic"])
         self.metrics.add([q_loss, q_mean])
         if not actor_due:
             return
