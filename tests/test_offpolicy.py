@@ -117,6 +117,57 @@ def test_fast_update_takes_the_reference_steps(cls, env):
     assert_same_learning(*ends)
 
 
+# (obs_dim, n_actions) of every env with a DQN preset
+DQN_SHAPES = {"CartPole-v1": (4, 2), "Acrobot-v1": (6, 3), "MountainCar-v0": (2, 3),
+              "LunarLander-v3": (8, 4)}
+
+
+def dqn_agent(env: str, fast: bool, **settings) -> DQN:
+    """A DQN of the preset's network shape, its buffer filled with random transitions."""
+    obs_dim, n = DQN_SHAPES[env]
+    preset = builtin_presets("dqn").get(env, {})
+    s = DQN.settings_type(env=env, fast_update=fast, buffer_size=1024, lr=3e-3,
+                          hidden=tuple(preset["hidden"]) if "hidden" in preset else None,
+                          **settings)
+    torch.manual_seed(0)
+    agent = DQN(s, gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+                gym.spaces.Discrete(n), np.random.default_rng(0))
+    rng, buf, m = np.random.default_rng(1), agent.buffer, 512
+    buf.obs[:m] = rng.standard_normal((m, obs_dim))
+    buf.next_obs[:m] = rng.standard_normal((m, obs_dim))
+    buf.actions[:m] = rng.integers(0, n, m)
+    buf.rewards[:m] = 3.0 * rng.standard_normal(m)  # |Q - y| on both sides of Huber's 1
+    buf.terminated[:m] = rng.random(m) < 0.1
+    buf.discounts[:m] = 0.99
+    buf.size = buf.pos = m
+    with torch.no_grad():  # a target apart from Q, so that the argmax of Double DQN matters
+        for p in agent.q_target.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return agent
+
+
+@pytest.mark.parametrize("env, settings", [
+    *((env, {}) for env in DQN_SHAPES),
+    ("CartPole-v1", {"double_q": True}), ("CartPole-v1", {"loss": "mse"}),
+    ("Acrobot-v1", {"max_grad_norm": 0.05}), ("Acrobot-v1", {"max_grad_norm": None}),
+    ("MountainCar-v0", {"activation": "tanh", "double_q": True})])
+def test_dqn_fast_update_takes_the_reference_steps(env, settings):
+    """Four gradient steps from the same network and minibatches: DQN's hand-written step
+    and its autograd reference report the same losses, Q and gradient norms and end at the
+    same parameters and Adam moments, on every preset's shape, Double DQN, either loss and
+    with or without clipping."""
+    ends, metrics = [], []
+    for fast in (True, False):
+        agent = dqn_agent(env, fast, **settings)
+        assert agent.fast() is fast
+        metrics.append(steps(agent, 4))
+        ends.append(learned_state(agent))
+    assert set(metrics[0]) == set(metrics[1]) >= {"q_loss", "q_mean", "grad_norm", "epsilon"}
+    for key, value in metrics[1].items():
+        assert metrics[0][key] == pytest.approx(value, rel=1e-4, abs=1e-5), key
+    assert_same_learning(*ends)
+
+
 @pytest.mark.parametrize("cls", [SAC, TD3])
 def test_clipped_gradient_norms_take_the_reference_steps(cls):
     """With max_grad_norm each optimizer's gradient is scaled to that norm first, on the

@@ -11,6 +11,10 @@ budget. The Bellman optimality backup, on a sample, with a target network Q':
 
 The target network is copied (tau = 1) or Polyak-averaged every ``target_update_interval``
 env steps, as Stable-Baselines3 counts them; gradients are clipped to ``max_grad_norm``.
+
+Two paths take the same step: the fast one (``fast_update``, ``offpolicy_fast.DQNStep``)
+writes the backward pass out on a flat parameter buffer with a fused Adam; the reference
+(``fast_update=False``, or ``RLF_REFERENCE``) is autograd.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+import rlfoundations.algos.offpolicy_fast as offpolicy_fast
 from rlfoundations.algos.offpolicy import OffPolicyAlgorithm, frozen_copy, polyak
 from rlfoundations.nn import CategoricalPolicy
 from rlfoundations.qnets import EpsilonGreedyActor, policy_hidden
@@ -42,6 +47,10 @@ class DQN(OffPolicyAlgorithm[DQNSettings]):
                                         self.s.activation)
         self.q_target = frozen_copy(self.policy)
         self._targets_at = 0  # env steps of the last target update
+        self.flat = {name: offpolicy_fast.flatten(m) for name, m in (
+            ("policy", self.policy), ("q_target", self.q_target))}
+        """Each module's flat buffer, by name: its parameters are views of it (either path)."""
+        self.fast_refused = offpolicy_fast.unsupported(self.policy)
 
     def make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"q": self.adam(list(self.policy.parameters()))}
@@ -74,6 +83,12 @@ class DQN(OffPolicyAlgorithm[DQNSettings]):
             self._targets_at = self.env_steps // interval * interval
 
     def learn_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        out = self.fast_or_reference_step(data, offpolicy_fast.DQNStep, False)
+        out["epsilon"] = self.epsilon()
+        return out
+
+    def reference_step(self, data: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The autograd step (the module docstring's backup and loss)."""
         s = self.s
         with torch.no_grad():
             next_q = self.q_target(data["next_obs"])
@@ -87,7 +102,7 @@ class DQN(OffPolicyAlgorithm[DQNSettings]):
         loss = F.smooth_l1_loss(q, y) if s.loss == "huber" else F.mse_loss(q, y)
         norm = self.step("q", loss, list(self.policy.parameters()), norm=True)
         return {"q_loss": float(loss.detach()), "q_mean": float(q.detach().mean()),
-                "grad_norm": norm, "epsilon": self.epsilon()}
+                "grad_norm": norm}
 
     def extra_state(self) -> dict[str, Any]:
         return {"targets_at": self._targets_at}

@@ -1,6 +1,6 @@
-"""SAC's and TD3's gradient step with the backward pass by hand (no autograd graph).
+"""DQN's, SAC's and TD3's gradient step with the backward pass by hand (no autograd graph).
 
-The same step as the autograd one in ``sac.py`` and ``td3.py`` (the reference;
+The same step as the autograd one in ``dqn.py``, ``sac.py`` and ``td3.py`` (the reference;
 ``tests/test_offpolicy.py`` compares the two on losses, parameters, targets and Adam's
 moments, on every network shape the shipped presets build), arranged for the CPU as
 ``ppo_fast`` arranges PPO's:
@@ -45,6 +45,16 @@ TD3 (mu = tanh(f_theta(s)), the smoothing noise drawn as the reference draws it)
     L_Q  = sum_k mean_i (Q_k(s_i, a_i) - y_i)^2        dL_Q/dQ_ki = 2 (Q_ki - y_i) / B
     L_mu = -mean_i Q_1(s_i, mu(s_i))                 dL_mu/df_i = -(1/B) dQ_1/da (1 - mu_i^2)
 
+DQN (Q_phi(s, .) one MLP with an output per action, Q' its target; Double DQN: the
+argmax from Q_phi, which then runs once on [s; s'] as SAC's actor does):
+
+    y_i      = R_i + discount_i (1 - term_i) max_a' Q'(s'_i, a')   (Double: Q'(s'_i, argmax Q))
+    d_i      = Q_phi(s_i, a_i) - y_i
+    L_huber  = mean_i [ d_i^2/2 if |d_i| < 1 else |d_i| - 1/2 ]    dL/dQ_i(a_i) = clip(d_i, -1, 1)/B
+    L_mse    = mean_i d_i^2                                          dL/dQ_i(a_i) = 2 d_i / B
+
+and zero for the other actions' outputs; the gradient's norm before clipping is a metric.
+
 The modules stay the owners of the parameters (their tensors are the views), so
 checkpoints, evaluation, the numpy actors and resume read them unchanged. Adam's moments
 live here while this path runs; they are handed to ``torch.optim.Adam``'s state before a
@@ -67,7 +77,7 @@ import torch
 from torch import nn
 
 from rlfoundations.algos.ppo_fast import activation_backward, adam_step
-from rlfoundations.nn import ACTIVATIONS, LOG_2PI
+from rlfoundations.nn import ACTIVATIONS, LOG_2PI, CategoricalPolicy
 from rlfoundations.qnets import DeterministicPolicy, SquashedGaussianPolicy, TwinQ
 from rlfoundations.settings import LOG_STD_MAX, LOG_STD_MIN
 
@@ -141,17 +151,23 @@ class FlatParams:
                             "exp_avg": self.of(p, self.exp_avg).clone(),
                             "exp_avg_sq": self.of(p, self.exp_avg_sq).clone()}
 
-    def adam(self, opt: torch.optim.Optimizer, max_norm: float | None) -> None:
+    def adam(self, opt: torch.optim.Optimizer, max_norm: float | None,
+             want_norm: bool = False) -> torch.Tensor | None:
         """One step of ``opt`` (its lr, betas, eps) on the gradient buffer, after clipping its
-        norm to ``max_norm`` as ``torch.nn.utils.clip_grad_norm_`` does."""
+        norm to ``max_norm`` as ``torch.nn.utils.clip_grad_norm_`` does; the norm before
+        clipping (None where neither ``max_norm`` nor ``want_norm`` asked for it)."""
         if not self.adam_loaded:
             self.load_adam(opt)
-        if max_norm is not None:
+        norm = None
+        if max_norm is not None or want_norm:
             norm = torch.linalg.vector_norm(self.grad)
+        if max_norm is not None:
+            assert norm is not None
             self.grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
         group = opt.param_groups[0]
         adam_step(self.flat, self.grad, self.exp_avg, self.exp_avg_sq, self.step_count,
                   group["lr"], betas=group["betas"], eps=group["eps"])
+        return norm
 
 
 def polyak_flat(target: torch.Tensor, source: torch.Tensor, tau: float) -> None:
@@ -166,8 +182,10 @@ def weight_grad(out: torch.Tensor, h: torch.Tensor, dh: torch.Tensor) -> None:
     """dW = h^T dh into ``out``, a (in, out) view (or (K, in, out) stacked), the product
     formed with the wider of (in, out) as its rows: where they are few (an action head's 6,
     an observation's 11) this build splits the sum over the minibatch between two threads,
-    and the thread count would change the numbers (a test checks it does not)."""
-    if out.shape[-2] >= out.shape[-1]:
+    and the thread count would change the numbers (a test checks it does not); a square one
+    is written straight into whichever orientation is contiguous (no copy)."""
+    rows, cols = out.shape[-2], out.shape[-1]
+    if rows > cols or (rows == cols and out.is_contiguous()):
         a, b, target = h.mT, dh, out
     else:
         a, b, target = dh.mT, h, out.mT
@@ -302,33 +320,35 @@ def _linears(modules: Sequence[nn.Module], act: type[nn.Module]) -> list[nn.Line
 
 
 def actor_linears(policy: nn.Module) -> list[nn.Linear] | None:
-    """The actor's Linear layers in order, where it is a chain this path computes."""
+    """The acting network's Linear layers in order (SAC's or TD3's actor, DQN's Q), where
+    it is a chain this path computes."""
     act = ACTIVATIONS.get(getattr(policy, "activation", ""))
     if act is None:
         return None
     if type(policy) is SquashedGaussianPolicy:
         return _linears([*policy.trunk, policy.head], act)
-    if type(policy) is DeterministicPolicy:
+    if type(policy) is DeterministicPolicy or type(policy) is CategoricalPolicy:
         return _linears(list(policy.net), act)
     return None
 
 
-def unsupported(policy: nn.Module, q: nn.Module) -> str | None:
+def unsupported(policy: nn.Module, q: nn.Module | None = None) -> str | None:
     """Why this path cannot compute these networks (None: it can): exactly a
-    ``SquashedGaussianPolicy`` or ``DeterministicPolicy`` whose layers are Linear and the
-    named activation (relu or tanh) in turn, and a ``TwinQ``, float32 on the CPU."""
+    ``SquashedGaussianPolicy``, ``DeterministicPolicy`` or (DQN's Q, ``q`` None)
+    ``CategoricalPolicy`` whose layers are Linear and the named activation (relu or tanh) in
+    turn, with a ``TwinQ`` (SAC, TD3), float32 on the CPU."""
     if actor_linears(policy) is None:
-        return f"the actor {type(policy).__name__} is not an MLP this path computes"
-    if type(q) is not TwinQ or q.activation not in ACTIVATIONS:
+        return f"the network {type(policy).__name__} is not an MLP this path computes"
+    if q is not None and (type(q) is not TwinQ or q.activation not in ACTIVATIONS):
         return "the critics are not a TwinQ with relu or tanh"
-    if any(p.dtype != torch.float32 or p.device.type != "cpu"
-           for p in (*policy.parameters(), *q.parameters())):
+    params = [*policy.parameters(), *(() if q is None else q.parameters())]
+    if any(p.dtype != torch.float32 or p.device.type != "cpu" for p in params):
         return "the parameters are not float32 on the CPU"
     return None
 
 
 class _Fast:
-    """What the SAC and TD3 steps share: the flat parameters of each optimized module."""
+    """What the DQN, SAC and TD3 steps share: the flat parameters of each optimized module."""
 
     flats: dict[str, FlatParams]
     """By optimizer name."""
@@ -514,3 +534,54 @@ class TD3Step(_Fast):
         polyak_flat(agent.flat["q_target"], agent.flat["q"], s.tau)
         polyak_flat(agent.flat["policy_target"], agent.flat["policy"], s.tau)
         self.metrics.add([actor_loss], at=2)
+
+
+class DQNStep(_Fast):
+    """DQN's gradient step by hand (the module docstring's equations) on ``agent``'s network
+    (a ``DQN``, whose modules are flattened: ``agent.flat``)."""
+
+    def __init__(self, agent: Any):
+        self.agent, s = agent, agent.s
+        self.max_norm = s.max_grad_norm
+        self.flats = {"q": FlatParams(agent.policy, agent.flat["policy"])}
+        tanh = agent.policy.activation == "tanh"
+        linears, target_linears = actor_linears(agent.policy), actor_linears(agent.q_target)
+        assert linears is not None and target_linears is not None
+        self.q = Mlp(linears, tanh, self.flats["q"])
+        self.target = Mlp(target_linears, tanh, None)
+        self.metrics = MetricSums(["q_loss", "q_mean", "grad_norm"])
+        self._obs2: dict[int, torch.Tensor] = {}
+
+    def step(self, data: dict[str, torch.Tensor], _due: bool = False) -> None:
+        s = self.agent.s
+        obs, next_obs = data["obs"], data["next_obs"]
+        b = obs.shape[0]
+        next_q = self.target.forward(next_obs)[-1]
+        if s.double_q:  # Q_phi once on [s; s']: the argmax of its s' half
+            obs2 = self._obs2.get(b)
+            if obs2 is None:
+                obs2 = self._obs2[b] = torch.empty(2 * b, obs.shape[1])
+            obs2[:b].copy_(obs)
+            obs2[b:].copy_(next_obs)
+            hs = self.q.forward(obs2)
+            best = hs[-1][b:].argmax(1, keepdim=True)
+            v_next = next_q.gather(1, best).squeeze(1)
+        else:
+            hs = self.q.forward(obs)
+            v_next = next_q.amax(1)
+        y = data["rewards"] + data["discounts"] * data["not_done"] * v_next
+        index = data["actions"].long().unsqueeze(1)
+        q = hs[-1][:b].gather(1, index).squeeze(1)
+        d = q - y
+        if s.loss == "huber":  # d^2/2 inside |d| < 1, |d| - 1/2 outside
+            ad = d.abs()
+            loss = torch.where(ad < 1.0, 0.5 * d * d, ad - 0.5).mean()
+            g = d.clamp(-1.0, 1.0).div_(b)
+        else:
+            loss = d.square().mean()
+            g = d.mul(2.0 / b)
+        dout = torch.zeros(b, hs[-1].shape[1]).scatter_(1, index, g.unsqueeze(1))
+        self.q.backward(hs, dout, b)
+        norm = self.flats["q"].adam(self.agent.optimizers["q"], self.max_norm, want_norm=True)
+        assert norm is not None
+        self.metrics.add([loss, q.mean(), norm])
