@@ -9,7 +9,9 @@ moments, on every network shape the shipped presets build), arranged for the CPU
   algorithm builds its networks, on either path), with a flat gradient buffer beside it, so
   Adam is one fused kernel per optimizer (``ppo_fast.adam_step``), clipping one norm, and a
   target's Polyak step one ``lerp_``: theta' <- theta' + tau (theta - theta');
-- the K critics are stacked (``TwinQ``'s (K, in, out) weights), each layer one ``baddbmm``:
+- the K critics are stacked (``TwinQ``'s (K, in, out) weights), each layer K products
+  into one (K, B, out) tensor (``stacked_mm``: at these shapes K ``addmm`` beat one
+  ``baddbmm``):
 
       x = [s, a],   h_0 = x,   h_l = act(h_{l-1} W_l + b_l),   Q_k = h_L W_{L+1} + b_{L+1}
 
@@ -184,6 +186,10 @@ def weight_grad(out: torch.Tensor, h: torch.Tensor, dh: torch.Tensor) -> None:
     an observation's 11) this build splits the sum over the minibatch between two threads,
     and the thread count would change the numbers (a test checks it does not); a square one
     is written straight into whichever orientation is contiguous (no copy)."""
+    if out.dim() == 3:  # stacked: one product per critic (see ``stacked_mm``)
+        for j in range(out.shape[0]):
+            weight_grad(out[j], h[j], dh[j])
+        return
     rows, cols = out.shape[-2], out.shape[-1]
     if rows > cols or (rows == cols and out.is_contiguous()):
         a, b, target = h.mT, dh, out
@@ -227,6 +233,20 @@ class Mlp:
                 dh = activation_backward(torch.mm(dh, self.layers[i][0]), h_in, self.tanh)
 
 
+def stacked_mm(a: torch.Tensor, b: torch.Tensor,
+               bias: torch.Tensor | None = None) -> torch.Tensor:
+    """a (K, B, n) @ b (K, n, m) (+ bias (K, 1, m)): (K, B, m), as K two-dimensional products
+    written into one tensor; on this CPU build one ``bmm``/``baddbmm`` of two is slower than
+    two ``mm``/``addmm`` at the critics' shapes (``benchmarks/offpolicy_update.py``)."""
+    out = torch.empty(b.shape[0], a.shape[1], b.shape[2])
+    for j in range(b.shape[0]):
+        if bias is None:
+            torch.mm(a[j], b[j], out=out[j])
+        else:
+            torch.addmm(bias[j], a[j], b[j], out=out[j])
+    return out
+
+
 class Stacked:
     """A ``TwinQ``'s K critics, each layer one batched product, on its flat buffer's views."""
 
@@ -245,7 +265,7 @@ class Stacked:
         for i, (w, b) in enumerate(self.layers):
             if first is not None:
                 w, b = w[:first], b[:first]
-            h = torch.baddbmm(b, h, w)
+            h = stacked_mm(h, w, b)
             if i < last:
                 h = h.tanh_() if self.tanh else h.relu_()
             hs.append(h)
@@ -259,7 +279,7 @@ class Stacked:
             weight_grad(gw, hs[i], dh)
             torch.sum(dh, 1, keepdim=True, out=gb)
             if i > 0:
-                dh = activation_backward(torch.bmm(dh, self.layers[i][0].transpose(1, 2)),
+                dh = activation_backward(stacked_mm(dh, self.layers[i][0].transpose(1, 2)),
                                          hs[i], self.tanh)
 
     def backward_input(self, hs: list[torch.Tensor], dq: torch.Tensor,
@@ -269,10 +289,10 @@ class Stacked:
         k = hs[0].shape[0]
         dh = dq
         for i in range(len(self.layers) - 1, 0, -1):
-            dh = activation_backward(torch.bmm(dh, self.layers[i][0][:k].transpose(1, 2)),
+            dh = activation_backward(stacked_mm(dh, self.layers[i][0][:k].transpose(1, 2)),
                                      hs[i], self.tanh)
         w0 = self.layers[0][0][:k, start:]
-        dx = torch.bmm(dh, w0.transpose(1, 2))
+        dx = stacked_mm(dh, w0.transpose(1, 2))
         return dx[0] if k == 1 else dx.sum(0)
 
 
