@@ -223,11 +223,17 @@ def test_the_two_paths_continue_each_other(cls):
     assert np.shares_memory(again.actor.numpy[0][0], first.detach().numpy())
 
 
-def test_the_reference_switch_reaches_the_off_policy_update():
-    agent = agent_for(SAC, "Pendulum-v1", True)
+@pytest.mark.parametrize("make", [
+    lambda: filled(agent_for(SAC, "Pendulum-v1", True), np.random.default_rng(1)),
+    lambda: filled(agent_for(TD3, "Pendulum-v1", True), np.random.default_rng(1)),
+    lambda: dqn_agent("CartPole-v1", True)])
+def test_the_reference_switch_reaches_the_off_policy_update(make):
+    agent = make()
     assert agent.fast()
     with reference.reference_paths():
         assert not agent.fast()
+        steps(agent, 1)
+        assert agent.fast_step is None  # the autograd step took it
 
 
 @pytest.mark.parametrize("policy_cls, actor_cls", [(SquashedGaussianPolicy, SquashedActor),

@@ -39,8 +39,9 @@ one-env step collector ``Collector.steps``    ``_batched_steps``       test_on_p
                        (per call)
 numpy actor            ``nn.make_actor``      ``TorchActor``           test_on_policy_path, close
                        (construction)                                  test_nn.py
-SAC and TD3 step by    ``algos/sac.py``,      the autograd step        test_offpolicy.py    close
-hand                   ``td3.py`` (per step)  (``reference_step``)
+DQN, SAC and TD3 step  ``algos/dqn.py``,      the autograd step        test_offpolicy.py    close
+by hand                ``sac.py``, ``td3.py`` (``reference_step``)
+                       (per step)
 ====================== ====================== ======================== ==================== =====
 
 Not switched, on purpose: Gymnasium's own ``CartPoleVectorEnv`` (Gymnasium's, not ours,
