@@ -27,6 +27,11 @@ Runs (a fixed small budget each; the first update's warm-up is included in every
   collector, the numpy actor.
 * ``ppo-cartpole``: PPO CartPole-v1, its built-in preset (8 envs), 16 updates: the numpy
   actor.
+* ``dqn-cartpole``: DQN CartPole-v1, its built-in preset, 6,000 env steps (2,500 gradient
+  steps of batch 64 through 256-256); ``sac-pendulum``: SAC Pendulum-v1, its preset (64-64),
+  3,000 env steps; ``sac-halfcheetah``, ``td3-halfcheetah``: SAC and TD3 on HalfCheetah-v5,
+  their presets (the Zoo's networks, batch 256) with learning from step 1,000, 2,000 env
+  steps: the hand-written off-policy step (the ``fast_update`` setting, measured).
 * ``mdp``: value iteration on a random sparse MDP (``--mdp-states`` S, default 1,000,000;
   A = 5, 20 successors per (s, a), gamma 0.95, tol 1e-6; a fresh model each time, so the
   kernel's build is counted): the sweep kernel against its reference, the plain scipy
@@ -102,13 +107,24 @@ def solve(S: int, sweeps: int | None = None) -> Callable[[], object]:
     return run
 
 
-FAST_UPDATE = "PPO fast update (setting)"
+FAST_UPDATE = "fast update (setting)"
 AGAIN = "all fast, again"
 """The same run under another name: its ratio is the noise floor of the table."""
 MDP_STATES = 1_000_000
 LONG_SWEEPS = 100
 HOPPER_BUDGET = {"total_timesteps": 4 * 2048}
+OFF_POLICY = {"dqn-cartpole": ("dqn", "CartPole-v1", {"total_timesteps": 6000}),
+              "sac-pendulum": ("sac", "Pendulum-v1", {"total_timesteps": 3000}),
+              "sac-halfcheetah": ("sac", "HalfCheetah-v5",
+                                  {"total_timesteps": 2000, "learning_starts": 1000}),
+              "td3-halfcheetah": ("td3", "HalfCheetah-v5",
+                                  {"total_timesteps": 2000, "learning_starts": 1000})}
+"""Runs whose one path is the fast update: (algo, env, budget)."""
+SPECS = {"hopper": ("ppo", "Hopper-v5", HOPPER_BUDGET), **OFF_POLICY}
+"""The runs the FAST_UPDATE variant can take again with ``fast_update=False``."""
 RUNS: dict[str, tuple[Callable[[], Callable[[], object]], list[str]]] = {
+    **{name: (lambda spec=spec: train(*spec), [FAST_UPDATE])
+       for name, spec in OFF_POLICY.items()},
     "hopper": (lambda: train("ppo", "Hopper-v5", HOPPER_BUDGET),
                ["lean env", "one-env collector", "numpy actor", FAST_UPDATE]),
     "pendulum": (lambda: train("ppo", "Pendulum-v1", {"total_timesteps": 6 * 4 * 256}),
@@ -142,7 +158,7 @@ def bench(name: str, repeats: int, skip: set[str], rng: random.Random
         if p in skip:
             continue
         if p == FAST_UPDATE:
-            slow = train("ppo", "Hopper-v5", HOPPER_BUDGET, fast_update=False)
+            slow = train(*SPECS[name], fast_update=False)
             variants[p] = lambda slow=slow: _timed(slow)
         else:
             variants[p] = lambda p=p: _off(p, fn)
