@@ -68,7 +68,8 @@ def test_reinforce_inverted_pendulum_every_seed(seed):
 
 @pytest.mark.parametrize("seed", range(2))
 def test_sac_pendulum_solves_with_its_preset(seed):
-    """The Zoo's Pendulum-v1 entry (20k steps, lr 1e-3): SB3 reaches about -150."""
+    """Its preset (20k steps, lr 1e-3 as the Zoo's; 64-64, tau 0.02): -200 within 2k to 3k
+    steps on seeds 0-4, where SB3 with the Zoo's settings ends near -150."""
     r = train("sac", env="Pendulum-v1", seed=seed, eval_every=2000, stop_when_solved=True,
               save=False, quiet=True)
     assert r["solved"] and r["final_eval_mean"] >= -200, r
