@@ -14,9 +14,10 @@ export NO_MKDOCS_2_WARNING := 1
 # fresh install here); it installs them without, and compileall then compiles them on all
 # cores (a few third-party files that are not Python 3 fail to compile, as under pip).
 # Compiled they must be: with PYTHONDONTWRITEBYTECODE set, as on these machines, every
-# process would otherwise compile torch again on import.
+# process would otherwise compile torch again on import. Not the packages' own test suites
+# (pandas/tests, scipy's, sympy's, ...: a fifth of the source), which nothing imports.
 PIP     := $(PY) -m pip install -q --no-compile
-COMPILE := $(PY) -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1 || true
+COMPILE := $(PY) -m compileall -q -j 0 -x '/tests?/' $(VENV)/lib > /dev/null 2>&1 || true
 
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
@@ -47,8 +48,9 @@ lint: $(VENV)/.installed-dev
 typecheck: $(VENV)/.installed-dev
 	$(VENV)/bin/mypy
 
-# pytest executes the notebooks (tests/test_notebooks.py); the strict site build then
-# renders the executed copies they left in build/notebooks/.
+# pytest executes the notebooks at their small size (tests/test_notebooks.py); the strict
+# site build then renders the executed copies they left in build/small/notebooks/, into
+# build/site/ (site/ is `make docs`'s, with the notebooks at full size).
 # mypy runs beside pytest: the suite leaves part of a core idle while its worker processes
 # start (about 30% of its time here), so the type check costs little wall time there.
 test: lint
@@ -57,7 +59,7 @@ test: lint
 	$(PY) -m pytest -q -n 2; tests=$$?; \
 	wait $$types; typed=$$?; echo "mypy:"; cat build/mypy.log; \
 	[ $$tests -eq 0 ] && [ $$typed -eq 0 ]
-	$(VENV)/bin/mkdocs build --strict -q
+	RLF_NOTEBOOK_SIZE=small $(VENV)/bin/mkdocs build --strict -q --site-dir build/site
 
 # The documentation site, into site/ (executes the notebooks whose copy is stale).
 docs: $(VENV)/.installed-dev

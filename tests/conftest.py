@@ -78,3 +78,28 @@ def pytest_configure(config):
     import torch
 
     torch.set_num_threads(1)
+
+
+# The tests that take longest (several seconds of CPU each: the notebooks, and those that
+# start processes: sweeps, Ctrl-C and SIGKILL, a CLI run), by node id prefix.
+LONGEST = (
+    "tests/test_notebooks.py::test_notebook_runs",
+    "tests/test_reliability.py",
+    "tests/test_long_runs.py",
+    "tests/test_experiments.py",
+    "tests/test_rlhf.py",
+    "tests/test_cli_train.py",
+    "tests/test_mujoco_path.py",
+    "tests/test_td.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The longest tests first (in the order of LONGEST), the rest in their usual order.
+    pytest-xdist (make test's -n 2) hands tests out in this order: a long one left for the
+    end would keep one worker busy while the other has nothing left to do."""
+    def rank(item) -> int:
+        return next((i for i, prefix in enumerate(LONGEST) if item.nodeid.startswith(prefix)),
+                    len(LONGEST))
+
+    items.sort(key=rank)

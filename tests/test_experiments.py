@@ -79,10 +79,12 @@ def test_grid_and_jobs(tmp_path):
     assert len(jobs) == 8 and len({j.run_dir for j in jobs}) == 8
 
 
-def test_sweep_runs_resumes_and_keeps_results(tmp_path):
+def test_sweep_in_worker_processes_runs_resumes_and_keeps_results(tmp_path):
+    """Two worker processes share the four jobs; the results come back in job order,
+    whichever worker finished first."""
     jobs = make_jobs("reinforce", grid({"lr": [1e-3, 2e-3]}), range(2), tmp_path,
                      common={"episodes": 3, "eval_episodes": 2})
-    results = run_jobs(jobs, tmp_path, workers=1, progress=False)
+    results = run_jobs(jobs, tmp_path, workers=2, progress=False)
     assert [(r["label"], r["seed"]) for r in results] == [
         ("lr=0.001", 0), ("lr=0.001", 1), ("lr=0.002", 0), ("lr=0.002", 1)]
     assert all(r["episodes"] == 3 for r in results)
@@ -92,13 +94,6 @@ def test_sweep_runs_resumes_and_keeps_results(tmp_path):
     again = run_jobs(jobs, tmp_path, workers=1, progress=False)  # all done: nothing reruns
     assert again == results
     assert (tmp_path / "lr=0.001" / "seed0" / "summary.json").stat().st_mtime_ns == stamp
-
-
-def test_sweep_in_worker_processes(tmp_path):
-    jobs = make_jobs("reinforce", [{}], range(2), tmp_path,
-                     common={"episodes": 2, "eval_episodes": 2})
-    results = run_jobs(jobs, tmp_path, workers=2, progress=False)
-    assert [r["seed"] for r in results] == [0, 1] and all(r["episodes"] == 2 for r in results)
 
 
 def test_sweep_rejects_bad_backend(tmp_path):
@@ -158,9 +153,11 @@ def test_gradient_variance_cli_cartpole(capsys):
 
 
 def test_resume_refuses_a_folder_with_other_settings(tmp_path):
+    from rlfoundations.experiments.sweep import _run_job  # what a worker runs, in-process
+
     jobs = make_jobs("reinforce", [{}], range(1), tmp_path,
                      common={"episodes": 2, "eval_episodes": 2})
-    run_jobs(jobs, tmp_path, workers=1, progress=False)
+    assert _run_job(jobs[0])["status"] == "ok"
     other = make_jobs("reinforce", [{}], range(1), tmp_path,
                       common={"episodes": 3, "eval_episodes": 2})
     with pytest.raises(ValueError, match=r"holds a run with other settings \(episodes\)"):

@@ -1,7 +1,9 @@
 """The lesson's notebooks: committed without outputs, and each runs top to bottom.
 
-Executing a notebook leaves its executed copy in build/notebooks/ (notebooks/execute.py),
-which the documentation build then renders instead of executing it again.
+The tests execute them at the small size (RLF_NOTEBOOK_SIZE=small: smaller budgets, the
+same cells), which leaves the executed copies in build/small/notebooks/
+(notebooks/execute.py); `make test`'s documentation build renders those instead of
+executing them again. `make docs` and `make notebooks` run them at full size.
 """
 
 import importlib.util
@@ -38,10 +40,51 @@ def test_committed_notebook_is_stripped(path):
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_runs(path):
-    out = nbexec.execute(path, force=True)
+    out = nbexec.execute(path, force=True, size="small")
+    assert out == ROOT / "build" / "small" / "notebooks" / path.name
     nb = json.loads(out.read_text(encoding="utf-8"))
     outputs = [o for c in nb["cells"] if c["cell_type"] == "code" for o in c["outputs"]]
     assert not [o for o in outputs if o["output_type"] == "error"]
     # every notebook draws at least one plot, shown inline (not lost to a non-GUI backend)
     assert any("image/png" in o.get("data", {}) for o in outputs), f"{path.name}: no plot"
-    assert nb["metadata"]["rlfoundations"]["source_key"] == nbexec.source_key(path)
+    meta = nb["metadata"]["rlfoundations"]
+    assert meta == {"source_key": nbexec.source_key(path, "small"), "size": "small"}
+
+
+def test_the_kernel_is_told_the_size(monkeypatch, tmp_path):
+    """The size reaches the kernel as RLF_NOTEBOOK_SIZE (the notebooks read it there), and
+    a small copy is written beside the full ones, never over them."""
+    import nbclient
+
+    seen = []
+
+    class Client:
+        def __init__(self, nb, **kwargs):
+            self.nb = nb
+
+        def execute(self, **kwargs):
+            seen.append(kwargs["env"][nbexec.SIZE_VAR])
+            return self.nb
+
+    monkeypatch.setattr(nbclient, "NotebookClient", Client)
+    monkeypatch.setattr(nbexec, "EXECUTED", tmp_path / "build" / "notebooks")
+    monkeypatch.setattr(nbexec, "ROOT", tmp_path)
+    monkeypatch.setenv(nbexec.SIZE_VAR, "small")
+    path = NOTEBOOKS[0]
+    small = nbexec.execute(path, force=True)  # the size from the environment
+    full = nbexec.execute(path, force=True, size="full")
+    assert seen == ["small", "full"]
+    assert small == tmp_path / "build" / "small" / "notebooks" / path.name
+    assert full == tmp_path / "build" / "notebooks" / path.name
+    keys = {json.loads(p.read_text(encoding="utf-8"))["metadata"]["rlfoundations"]["source_key"]
+            for p in (small, full)}
+    assert keys == {nbexec.source_key(path, "small"), nbexec.source_key(path)}
+    assert len(keys) == 2  # a small copy is never fresh for the full size
+
+
+def test_a_size_other_than_full_or_small_is_refused(monkeypatch):
+    monkeypatch.setenv(nbexec.SIZE_VAR, "tiny")
+    with pytest.raises(ValueError, match=r"RLF_NOTEBOOK_SIZE='tiny': expected one of full, small"):
+        nbexec.size_from_env()
+    monkeypatch.setenv(nbexec.SIZE_VAR, "")
+    assert nbexec.size_from_env() == "full"
