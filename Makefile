@@ -18,6 +18,9 @@ export NO_MKDOCS_2_WARNING := 1
 # (pandas/tests, scipy's, sympy's, ...: a fifth of the source), which nothing imports.
 PIP     := $(PY) -m pip install -q --no-compile
 COMPILE := $(PY) -m compileall -q -j 0 -x '/tests?/' $(VENV)/lib > /dev/null 2>&1 || true
+# The dev extra's install runs on one core: the other compiles meanwhile what is already
+# there (torch and its dependencies, a third of the source), and COMPILE skips those after.
+COMPILE_BESIDE := $(PY) -m compileall -q -x '/tests?/' $(VENV)/lib > /dev/null 2>&1 || true
 
 $(VENV)/.base:
 	$(PYTHON) -m venv $(VENV)
@@ -30,7 +33,8 @@ $(VENV)/.installed: $(VENV)/.base pyproject.toml
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.base pyproject.toml
-	$(PIP) -e '.[dev]'
+	$(COMPILE_BESIDE) & compiling=$$!; \
+	$(PIP) -e '.[dev]'; installed=$$?; wait $$compiling; [ $$installed -eq 0 ]
 	$(COMPILE)
 	touch $@ $(VENV)/.installed
 

@@ -63,14 +63,19 @@ def test_failing_trial_is_recorded_and_the_others_reported(tmp_path, capsys, wor
     assert "Traceback" in (bad / "traceback.txt").read_text()
 
 
-def test_a_worker_that_dies_is_retried_then_recorded(tmp_path):
+def test_a_worker_that_dies_is_retried_then_recorded(tmp_path, monkeypatch):
+    """Retried up to MAX_TRIES runs (3), then recorded; here 2 runs, a worker start less."""
+    from rlfoundations.experiments import sweep
+
+    assert sweep.MAX_TRIES == 3  # docs/reliability.md: "after 3 deaths"
+    monkeypatch.setattr(sweep, "MAX_TRIES", 2)
     jobs = make_jobs("reinforce", grid({"env": ["CartPole-v1",
                                                 "tests.faulty_envs:Crashing-v0"]}),
                      range(1), tmp_path, common={"episodes": 10, "eval_every": 0,
                                                  "eval_episodes": 2})
     results = run_jobs(jobs, tmp_path, workers=2, progress=False)
     assert [r["status"] for r in results] == ["ok", "failed"]
-    assert "died 3 times" in results[1]["error"] and "exit code 17" in results[1]["error"]
+    assert "died 2 times" in results[1]["error"] and "exit code 17" in results[1]["error"]
 
 
 def _children(pid: int) -> list[int]:
