@@ -24,8 +24,9 @@ theme:
       primary: indigo
       toggle: {icon: material/brightness-4, name: Light mode}
 
-# docs/hooks.py: executes the notebooks (or reuses the copies the tests just executed, in
-# build/notebooks/) and adds them to the site; copies MathJax into site/assets/mathjax/.
+# docs/hooks.py: executes the notebooks (or reuses fresh executed copies: build/notebooks/
+# at full size, build/small/notebooks/ under RLF_NOTEBOOK_SIZE=small, as make test's build)
+# and adds them to the site; copies MathJax into site/assets/mathjax/.
 hooks:
   - docs/hooks.py
 
