@@ -125,7 +125,7 @@ SPECS = {"hopper": ("ppo", "Hopper-v5", HOPPER_BUDGET), **OFF_POLICY}
 RUNS: dict[str, tuple[Callable[[], Callable[[], object]], list[str]]] = {
     **{name: (lambda spec=spec: train(*spec), [FAST_UPDATE])
        for name, spec in OFF_POLICY.items()},
-    "hopper": (lambda: train("ppo", "Hopper-v5", HOPPER_BUDGET),
+    "hopper": (lambda: train(*SPECS["hopper"]),
                ["lean env", "one-env collector", "numpy actor", FAST_UPDATE]),
     "pendulum": (lambda: train("ppo", "Pendulum-v1", {"total_timesteps": 6 * 4 * 256}),
                  ["Pendulum vector env", "numpy actor"]),
