@@ -18,6 +18,11 @@ machine's noise falls on all of them alike; the table gives medians over ``--rep
 
 Time per step: this thread's CPU time at one torch thread (less moved by the other
 processes of a shared machine than the wall clock), the wall clock at two.
+
+The floor: the step's matmul FLOPs (``step_flops``, counted from the shapes) at the rate
+this machine reaches on a 256-row product of the first hidden width at the row's thread
+count (measured in the same run, ``matmul_gflops``); "of floor" is the floor over the fast
+step's time.
 """
 
 from __future__ import annotations
@@ -96,6 +101,46 @@ def sb3(algo: str):
     return run
 
 
+def step_flops(algo: str, policy_delay: int = 2) -> float:
+    """The matmul FLOPs of one gradient step (2 per multiply-add; the elementwise work and
+    Adam are left out): the fast step's products, the fewest the algorithm needs.
+
+    SAC, B rows, actor A (obs -> h -> h -> 2 act), K = 2 critics C ([obs, act] -> h -> h -> 1),
+    S(N) = sum of in x out over N's layers, S'(N) = without its first layer:
+    actor on [s; s'] 2(2B)S(A); target critics on s' 2KB S(C); critics forward, weight and
+    input gradients 2KB (2S(C) + S'(C)); through them for the actor 2KB (S(C) + S'(C) +
+    act h); the actor's backward 2B (S(A) + S'(A)). TD3: the target actor on s' and the
+    target critics, the critics' step, and every ``policy_delay`` steps the actor through
+    Q_1 alone."""
+    h1, h2 = HIDDEN[algo]
+    if algo == "sac":
+        a = [(OBS, h1), (h1, h2), (h2, 2 * ACT)]
+    else:
+        a = [(OBS, h1), (h1, h2), (h2, ACT)]
+    c = [(OBS + ACT, h1), (h1, h2), (h2, 1)]
+    S = lambda layers: sum(i * o for i, o in layers)  # noqa: E731
+    sa, sa1, sc, sc1 = S(a), S(a[1:]), S(c), S(c[1:])
+    b, k = BATCH, 2
+    critics = 2 * k * b * (2 * sc + sc1)
+    if algo == "sac":
+        return (2 * 2 * b * sa + 2 * k * b * sc + critics
+                + 2 * k * b * (sc + sc1 + ACT * h1) + 2 * b * (sa + sa1))
+    actor = 2 * b * sa + 2 * b * (sc + sc1 + ACT * h1) + 2 * b * (sa + sa1)
+    return 2 * b * sa + 2 * k * b * sc + critics + actor / policy_delay
+
+
+def matmul_gflops(width: int, repeats: int = 200) -> float:
+    """GFLOPS of (BATCH, width) @ (width, width) at torch's current thread count (best of 5)."""
+    a, w = torch.randn(BATCH, width), torch.randn(width, width)
+    best = float("inf")
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            torch.mm(a, w)
+        best = min(best, (time.perf_counter() - t0) / repeats)
+    return 2 * BATCH * width * width / best / 1e9
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--algos", nargs="+", default=["sac", "td3"])
@@ -109,8 +154,9 @@ def main() -> None:
           f"actions); {args.steps} steps x {args.repeats} repeats; ms per gradient step "
           "(median; CPU time at 1 thread, wall at 2)")
     print("\n| algo | threads | " + " | ".join(args.systems) + " | "
-          + " | ".join(f"SB3 / {s}" for s in args.systems if s != "sb3") + " |")
-    print("|---|---:|" + "---:|" * (2 * len(args.systems) - ("sb3" in args.systems)))
+          + " | ".join(f"SB3 / {s}" for s in args.systems if s != "sb3")
+          + " | GFLOP a step | GFLOPS (256 rows) | floor ms | fast: of floor |")
+    print("|---|---:|" + "---:|" * (2 * len(args.systems) - ("sb3" in args.systems) + 4))
     for algo in args.algos:
         runs = {name: (sb3(algo) if name == "sb3" else ours(algo, name))
                 for name in args.systems}
@@ -131,7 +177,11 @@ def main() -> None:
             cells = [f"{med[n]:.2f}" for n in runs]
             ratios = ([f"{med['sb3'] / med[n]:.2f}x" for n in runs if n != "sb3"]
                       if "sb3" in med else [])
-            print(f"| {algo} | {threads} | " + " | ".join(cells + ratios) + " |", flush=True)
+            flops, rate = step_flops(algo), matmul_gflops(HIDDEN[algo][0])
+            floor = flops / rate / 1e6  # ms
+            share = f"{floor / med['fast']:.0%}" if "fast" in med else ""
+            print(f"| {algo} | {threads} | " + " | ".join(cells + ratios)
+                  + f" | {flops / 1e9:.3f} | {rate:.0f} | {floor:.2f} | {share} |", flush=True)
     torch.set_num_threads(1)
 
 
