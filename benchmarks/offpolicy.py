@@ -27,7 +27,11 @@ efficiency  Sample efficiency and quality, from runs made with ``rlf train sac|t
             --eval-every 10000`` (hours each: they checkpoint, and ``rlf train --resume``
             continues them; a run still going is read as far as it got): the first
             evaluation at or above the Zoo's 1M-step PPO score (env steps, train wall s),
-            the best, and the evaluation at 1M against the Zoo's 1M-step SAC score.
+            the best, and the evaluation at 1M against the Zoo's 1M-step SAC score. A run
+            made with ``--target SCORE --stop-when-solved`` ends at that evaluation, so
+            its summary's ``train_cpu_s`` is the CPU time to the score (at one torch
+            thread about its wall time on an idle core, where the wall time of a run
+            beside others says little).
 
 Every finished run is added to ``--out`` at once (rewritten atomically), and a rerun with the
 same ``--out`` skips the runs already there. Run as a script, this folder would shadow the
@@ -296,8 +300,9 @@ def print_tables(results: list[dict]) -> None:
 def efficiency(run_dirs: list[str]) -> None:
     """The efficiency table of runs made with ``rlf train`` (see the module's docstring)."""
     print("| run | algo | env | seed | env steps so far | first eval >= the Zoo's PPO score "
-          "(env steps / train s) | best eval | eval at 1M (the Zoo's SAC) |")
-    print("|---|---|---|---:|---:|---|---:|---|")
+          "(env steps / train s) | train CPU s to it | best eval | eval at 1M (the Zoo's "
+          "SAC) |")
+    print("|---|---|---|---:|---:|---|---:|---:|---|")
     for run in run_dirs:
         config = json.loads((Path(run) / "config.json").read_text())
         algo, env_id = config["algo"], config["env"]
@@ -306,10 +311,17 @@ def efficiency(run_dirs: list[str]) -> None:
         first = next(((n, t) for n, t, e in curve if e >= ppo), None)
         at_1m = [e for n, t, e in curve if n >= 1_000_000]
         sac = _common.ZOO_SAC_SCORE.get(env_id, float("nan"))
+        cpu = "-"
+        summary_file = Path(run) / "summary.json"
+        if first and config.get("stop_when_solved") and config.get("target") == ppo \
+                and summary_file.exists():
+            summary = json.loads(summary_file.read_text())
+            if summary.get("solved_at_env_steps") == first[0]:
+                cpu = f"{summary['train_cpu_s']:.0f}"
         print(f"| {Path(run).name} | {algo} | {env_id} | {config['seed']} | "
               f"{curve[-1][0] if curve else 0:,} | "
               + (f"{first[0]:,} / {first[1]:.0f} s" if first else f"not yet ({ppo:.0f})")
-              + f" | {max((e for _, _, e in curve), default=float('nan')):.0f} | "
+              + f" | {cpu} | {max((e for _, _, e in curve), default=float('nan')):.0f} | "
               + (f"{at_1m[0]:.0f} ({sac:.0f})" if at_1m else f"- ({sac:.0f})") + " |")
 
 
