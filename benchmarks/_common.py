@@ -14,7 +14,7 @@ import platform
 import statistics
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -147,6 +147,44 @@ class Judge:
 
 def median(xs) -> float:
     return float(statistics.median(xs))
+
+
+def med(xs) -> float:
+    """The median of the values that are not None (nan if none is)."""
+    xs = [x for x in xs if x is not None]
+    return float(statistics.median(xs)) if xs else float("nan")
+
+
+def run_resumable(out: Path, section: str, steps: int | None, where: str,
+                  runs: Iterable[tuple[str, str, int, Callable[[], dict]]]) -> list[dict]:
+    """Each (system, case, seed, thunk) of ``runs`` whose result is not yet in ``out``: run,
+    its result dict (``where`` names its case's key, e.g. "env") added to ``out`` at once
+    (rewritten atomically), so that a stopped benchmark resumes where it was; a run that
+    raises is recorded as its error and does not sink the others. Every result in ``out``
+    is returned."""
+    from rlfoundations.runs import write_json
+
+    record = (json.loads(out.read_text()) if out.exists()
+              else {"machine": machine(), "results": []})
+    done = {(r["section"], r["system"], r[where], r["seed"], r.get("steps"))
+            for r in record["results"]}
+    for system, case, seed, thunk in runs:
+        key = (section, system, case, seed, steps)
+        if key in done:
+            print(f"# {key} already in {out}: skipped", flush=True)
+            continue
+        t0 = time.perf_counter()
+        try:
+            r = thunk()
+        except Exception as exc:  # one failing run does not sink the others  # noqa: BLE001
+            r = {"error": f"{type(exc).__name__}: {exc}"}
+        r |= {"section": section, "system": system, where: case, "seed": seed,
+              "steps": steps, "elapsed_s": time.perf_counter() - t0,
+              "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+        record["results"].append(r)
+        write_json(out, record)
+        print(json.dumps({k: v for k, v in r.items() if k != "curve"}), flush=True)
+    return record["results"]
 
 
 def print_table(title: str, systems: dict[str, list[Result]], baseline: str,

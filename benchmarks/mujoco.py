@@ -56,6 +56,7 @@ from pathlib import Path
 import _common
 import _path  # before anything imports mujoco: this file's name would shadow it
 import numpy as np
+from _common import med
 
 PRESETS = _path.HERE / "presets"
 EVAL_EPISODES = 10
@@ -211,45 +212,13 @@ def _thunk(args, system: str, env_id: str, seed: int):
     return pendulum
 
 
-def load(path: Path) -> dict:
-    if path.exists():
-        return json.loads(path.read_text())
-    return {"machine": _common.machine(), "results": []}
-
-
 def run_section(args) -> None:
-    from rlfoundations.runs import write_json
-
-    out = Path(args.out)
-    record = load(out)
-    done = {(r["section"], r["system"], r["env"], r["seed"], r.get("steps"))
-            for r in record["results"]}
     steps = None if args.section == "pendulums" else args.steps
-    for system, env_id, seed, thunk in section_runs(args):
-        key = (args.section, system, env_id, seed, steps)
-        if key in done:
-            print(f"# {key} already in {out}: skipped", flush=True)
-            continue
-        t0 = time.perf_counter()
-        try:
-            r = thunk()
-        except Exception as exc:  # one failing run does not sink the others  # noqa: BLE001
-            r = {"error": f"{type(exc).__name__}: {exc}"}
-        r |= {"section": args.section, "system": system, "env": env_id, "seed": seed,
-              "steps": steps, "elapsed_s": time.perf_counter() - t0,
-              "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
-        record["results"].append(r)
-        write_json(out, record)
-        print(json.dumps({k: v for k, v in r.items() if k != "curve"}), flush=True)
-    print_tables(record["results"])
+    print_tables(_common.run_resumable(Path(args.out), args.section, steps, "env",
+                                       section_runs(args)))
 
 
 # ------------------------------------------------------------------------ tables
-def med(xs) -> float:
-    xs = [x for x in xs if x is not None]
-    return float(statistics.median(xs)) if xs else float("nan")
-
-
 def print_tables(results: list[dict]) -> None:
     ok = [r for r in results if "error" not in r]
     for r in results:

@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import tempfile
 import time
@@ -50,6 +49,7 @@ from pathlib import Path
 
 import _common
 import _path  # before anything imports mujoco: this file's name would shadow it
+from _common import med
 
 PRESETS = _path.HERE / "presets"
 EVAL_EPISODES = 10
@@ -232,36 +232,8 @@ def _throughput(system, algo, env_id, seed, steps, sbx_python=None):
 
 
 def run_section(args) -> None:
-    from rlfoundations.runs import write_json
-
-    out = Path(args.out)
-    record = (json.loads(out.read_text()) if out.exists()
-              else {"machine": _common.machine(), "results": []})
     steps = args.learning_steps if args.section == "throughput" else None
-    done = {(r["section"], r["system"], r["case"], r["seed"], r.get("steps"))
-            for r in record["results"]}
-    for system, case, seed, thunk in runs(args):
-        key = (args.section, system, case, seed, steps)
-        if key in done:
-            print(f"# {key} already in {out}: skipped", flush=True)
-            continue
-        t0 = time.perf_counter()
-        try:
-            r = thunk()
-        except Exception as exc:  # one failing run does not sink the others  # noqa: BLE001
-            r = {"error": f"{type(exc).__name__}: {exc}"}
-        r |= {"section": args.section, "system": system, "case": case, "seed": seed,
-              "steps": steps, "elapsed_s": time.perf_counter() - t0,
-              "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
-        record["results"].append(r)
-        write_json(out, record)
-        print(json.dumps(r), flush=True)
-    print_tables(record["results"])
-
-
-def med(xs) -> float:
-    xs = [x for x in xs if x is not None]
-    return float(statistics.median(xs)) if xs else float("nan")
+    print_tables(_common.run_resumable(Path(args.out), args.section, steps, "case", runs(args)))
 
 
 def print_tables(results: list[dict]) -> None:
