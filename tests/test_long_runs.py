@@ -164,6 +164,20 @@ def test_resume_of_a_finished_run_changes_nothing(tmp_path):
         (run / CHECKPOINT_FILE).unlink() or resume(run)
 
 
+def test_resume_of_a_run_stopped_when_solved_changes_nothing(tmp_path):
+    """A run that stopped at its target (stop_when_solved) is complete: a resume keeps its
+    model and log, and does not train on to the next evaluation."""
+    run = tmp_path / "solved"
+    first = train("reinforce", episodes=200, run_dir=str(run), quiet=True, eval_episodes=2,
+                  eval_every=100, target=1.0, stop_when_solved=True)
+    assert first["solved"] and first["env_steps"] < 1000
+    model = (run / "model.safetensors").read_bytes()
+    again = resume(run, quiet=True)
+    assert (again["episodes"], again["env_steps"]) == (first["episodes"], first["env_steps"])
+    assert len(read_progress(run, "episode")) == first["episodes"]
+    assert (run / "model.safetensors").read_bytes() == model
+
+
 def test_tensorboard_logs_the_usual_keys(tmp_path):
     pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

@@ -415,7 +415,7 @@ class Trainer:
         self._last_flush = self._last_checkpoint = time.perf_counter()
         if self._last_good is None:
             self._checkpoint()  # the initial state: a good model to fall back to
-        while not self.agent.finished():
+        while not (self.agent.finished() or self._stopped_solved()):
             with self._mid_batch():
                 go_on = self._batch()
             if not go_on:
@@ -451,8 +451,12 @@ class Trainer:
                 return False
         if self._evaluation_due():
             self._evaluate()
-            return not (self.settings.stop_when_solved and state.solved_at is not None)
+            return not self._stopped_solved()
         return True
+
+    def _stopped_solved(self) -> bool:
+        """Solved with stop_when_solved: the run is complete (a resumed one too)."""
+        return self.settings.stop_when_solved and self.state.solved_at is not None
 
     def _collect_and_update(self) -> tuple[Batch, dict[str, float] | None]:
         """The batch and the update's metrics, timed into train_s and train_cpu_s; no update
