@@ -288,7 +288,7 @@ def efficiency(run_dirs: list[str]) -> None:
         if first and config.get("stop_when_solved") and config.get("target") == ppo \
                 and summary_file.exists():
             summary = json.loads(summary_file.read_text())
-            if summary.get("solved_at_env_steps") == first[0]:
+            if summary.get("solved_at_env_steps") == summary.get("env_steps") == first[0]:
                 cpu = f"{summary['train_cpu_s']:.0f}"
         print(f"| {Path(run).name} | {algo} | {env_id} | {config['seed']} | "
               f"{curve[-1][0] if curve else 0:,} | "
