@@ -191,6 +191,28 @@ def test_figure_6_5_maximization_bias_q_learning_prefers_left_double_q_does_not(
     assert left["q-learning"][:50].mean() > 2 * left["double-q"][:50].mean()
 
 
+def test_double_q_counts_each_tables_own_updates_in_its_step_size():
+    """alpha / N(s,a)^omega with N the updates of the table being updated: one step from s0
+    to the end paying 1, so after k updates of its own a table holds
+    1 - prod_{j<=k} (1 - alpha / j^omega), however the coin interleaved the two tables."""
+    from rlfoundations.td.control import ControlSettings, _Control
+
+    P = sp.csr_matrix(np.array([[0.0, 1.0], [0.0, 1.0]]))
+    mdp = TabularMDP(P, np.array([[1.0], [0.0]]), 0.9, initial=[1.0, 0.0], terminal=[1])
+    episodes, alpha, omega = 9, 0.8, 0.75
+    control = _Control(mdp, ControlSettings(algo="double-q", runs=40, episodes=episodes,
+                                            alpha=alpha, omega=omega, epsilon=Schedule(0.0)))
+    control.run()
+    assert control.Q2 is not None
+    after = 1 - np.cumprod(1 - alpha / np.arange(1, episodes + 1) ** omega)
+    after = np.concatenate([[0.0], after])  # after[k]: the value after k own updates
+    q1, q2 = control.Q[:, 0, 0], control.Q2[:, 0, 0]
+    k1 = np.abs(q1[:, None] - after[None]).argmin(1)
+    assert 0 < k1.min() and k1.max() < episodes  # the coin gave both tables some updates
+    np.testing.assert_allclose(q1, after[k1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(q2, after[episodes - k1], rtol=0, atol=1e-12)
+
+
 def _best_over_alpha(algo: str, alphas: list[float], runs: int = 50, **kwargs) -> float:
     walk = random_walk(19, left_reward=-1.0)
     res = predict_v(walk, random_policy(walk), algo, runs=runs * len(alphas), episodes=10,

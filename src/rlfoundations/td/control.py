@@ -17,7 +17,8 @@ Each algorithm moves one entry of Q toward a target after every step (alpha the 
 Behaviour policies are the lesson's (section 71.2): epsilon-greedy around argmax_a Q(s,a)
 (ties broken at random), or softmax(Q(s,a) / tau), with a schedule over each run's
 episodes. Step sizes are alpha (constant, or a schedule over episodes) times 1 / N(s,a)^omega
-where omega is given, N(s,a) the run's visit count. Per-MDP presets (``td.presets``) give
+where omega is given, N(s,a) the run's count of updates of the table being updated (double-q:
+each table its own count, about half the visits). Per-MDP presets (``td.presets``) give
 the settings a caller leaves out.
 
 Measured against the exact answer: the trace records, per run and episode, the online
@@ -209,6 +210,9 @@ class _Control:
         self.Q = np.broadcast_to(init, (N, S, A)).copy()
         self.Q2 = self.Q.copy() if s.algo == "double-q" else None
         self.visits = np.zeros((N, S, A), dtype=np.int64) if s.omega else None
+        """N(s,a) of alpha / N(s,a)^omega: the updates of Q(s,a) so far (of Q1 for double-q)."""
+        self.visits2 = self.visits.copy() if s.omega and self.Q2 is not None else None
+        """double-q: the updates of Q2(s,a), Q2's own count."""
         self.runs = np.arange(N)
         self.episode = np.zeros(N, dtype=np.int64)
         self.G = np.zeros(N)
@@ -284,21 +288,25 @@ class _Control:
         assert self.Q2 is not None
         n = self.runs
         first = self.rng.random(len(n)) < 0.5
-        for learner, other, which in ((self.Q, self.Q2, first), (self.Q2, self.Q, ~first)):
+        tables = ((self.Q, self.Q2, first, self.visits), (self.Q2, self.Q, ~first, self.visits2))
+        for learner, other, which, visits in tables:
             pick = greedy(learner[n, nxt], self.rng)
             target = r + np.where(cont > 0, cont * other[n, nxt, pick], 0.0)
-            self._move(learner, state, a, target, live & which)
+            self._move(learner, state, a, target, live & which, visits)
 
-    def _move(self, Q: np.ndarray, state, a, target, live) -> None:
-        """Q(s,a) += alpha_t (target - Q(s,a)) in the live runs."""
+    def _move(self, Q: np.ndarray, state, a, target, live,
+              visits: np.ndarray | None = None) -> None:
+        """Q(s,a) += alpha_t / N(s,a)^omega (target - Q(s,a)) in the live runs, N(s,a) counted
+        in ``visits`` (the table's own count; default ``self.visits``)."""
         n = self.runs[live]
         st, at = state[live], a[live]
         sched = self.s.alpha
         alpha: float | np.ndarray = sched(self.episode[n]) if isinstance(sched, Schedule) \
             else sched
-        if self.visits is not None:
-            self.visits[n, st, at] += 1
-            alpha = alpha / self.visits[n, st, at] ** self.s.omega
+        visits = self.visits if visits is None else visits
+        if visits is not None:
+            visits[n, st, at] += 1
+            alpha = alpha / visits[n, st, at] ** self.s.omega
         Q[n, st, at] += alpha * (target[live] - Q[n, st, at])
 
     def _count_start(self, a, live) -> None:
