@@ -5,6 +5,7 @@ the episodes each control algorithm's preset needs on FrozenLake 8x8 and Taxi.
                                   [--repeats 3]
     python benchmarks/td.py budgets [--runs 100] [--mdps frozenlake8x8 taxi]
                                     [--algos sarsa ...] [--checks 20] [--seed 0]
+                                    [--set KEY=VALUE ...]
     python benchmarks/td.py eps-bias [--mdps frozenlake8x8 taxi] [--eps 0.3 0.1 0.05]
 
 ``speed``: Q-learning on CliffWalking (epsilon 0.1, alpha 0.5, gamma 1), 1,000 runs of 500
@@ -20,6 +21,9 @@ td.json``, gamma 0.99 as the built-in MDPs have it) for the preset's budget of e
 ``--checks`` times along the budget. Printed per algorithm: the fraction of runs within 1%
 of V* at the budget, the first check at which at least 95% were, and the median regret in
 percent of V*. soft-q's greedy policy is compared with the hard V* as the others'.
+``--set KEY=VALUE`` overrides a preset setting (a number, a schedule such as
+``linear:1.0:0.1:10000``, or the behaviour's name), so a candidate preset is checked the same
+way before it goes into ``td.json``; the row prints what was set.
 
 ``eps-bias``: exact, no sampling: the fixed point that Expected SARSA reaches at a constant
 epsilon, Q = R + gamma P sum_a' pi_eps(a'|s') Q(s', a') with pi_eps epsilon-greedy around
@@ -100,19 +104,21 @@ def speed(args) -> None:
 def budgets(args) -> None:
     from rlfoundations.mdp.examples import make
     from rlfoundations.td import CONTROL_ALGOS, learn_q
-    from rlfoundations.td.presets import preset_for
+    from rlfoundations.td.presets import check_settings, preset_for
 
     rows = []
+    given = _overrides(args.set)
     for name in args.mdps:
         mdp = make(name)
         for algo in args.algos or CONTROL_ALGOS:
-            budget = int(preset_for(mdp, algo).get("episodes", 0))
+            over = check_settings(given, "--set", algo)
+            budget = int(over.get("episodes", preset_for(mdp, algo).get("episodes", 0)))
             if not budget:
                 print(f"{name} {algo}: no preset", flush=True)
                 continue
             t0 = time.process_time()
-            res = learn_q(mdp, algo=algo, runs=args.runs, seed=args.seed,
-                          eval_every=max(1, budget // args.checks))
+            res = learn_q(mdp, **{**over, "algo": algo, "runs": args.runs, "seed": args.seed,
+                                  "eval_every": max(1, budget // args.checks)})
             seconds = time.process_time() - t0
             regret = (res.V_star_start - res.greedy_value) / abs(res.V_star_start)
             within = (regret <= 0.01).mean(axis=0)  # a NaN value (never ends) is not within
@@ -120,6 +126,8 @@ def budgets(args) -> None:
             first = str(res.eval_episodes[met[0]]) if len(met) else "missed"
             row = (f"| {name} | {algo} | {budget} | {within[-1]:.2f} | {first} | "
                    f"{100 * np.nanmedian(regret[:, -1]):.2f} | {seconds:.0f} |")
+            if given:
+                row += " set " + " ".join(f"{k}={v}" for k, v in given.items()) + " |"
             rows.append(row)
             print(row, flush=True)
             print("    within 1% at each check: " + " ".join(
@@ -130,6 +138,27 @@ def budgets(args) -> None:
           ">= 95% | median regret % | CPU s |")
     print("|---|---|---|---|---|---|---|")
     print("\n".join(rows))
+
+
+def _overrides(pairs: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` pairs as preset settings: integers, numbers, else the text (a schedule
+    or a behaviour's name)."""
+    out: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {pair!r}: expected KEY=VALUE")
+        value: object = text
+        for kind in (int, float):
+            try:
+                value = kind(text)
+                break
+            except ValueError:
+                pass
+        if key in ("alpha", "omega", "q_init") and isinstance(value, int):
+            value = float(value)
+        out[key] = value
+    return out
 
 
 def eps_bias(args) -> None:
@@ -175,6 +204,8 @@ def main() -> None:
     bp.add_argument("--algos", nargs="+", default=None)
     bp.add_argument("--checks", type=int, default=20)
     bp.add_argument("--seed", type=int, default=0)
+    bp.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="override a preset setting (e.g. alpha=0.1 temperature=0.5)")
     ep = sub.add_parser("eps-bias", help="exact: the greedy policy of Expected SARSA's "
                         "fixed point at a constant epsilon, against V*")
     ep.add_argument("--mdps", nargs="+", default=["frozenlake8x8", "taxi"])
