@@ -330,12 +330,13 @@ def test_rlf_td_applies_the_preset_and_options_override_it(tmp_path, capsys):
     want = preset_for(make("frozenlake8x8"), "expected-sarsa")
     assert main(base) == 0
     got = json.loads(capsys.readouterr().out)["settings"]
-    assert got["episodes"] == 2 and got["epsilon"] == str(want["epsilon"])
+    assert got["episodes"] == 2 and got["temperature"] == str(want["temperature"])
+    assert got["behaviour"] == want["behaviour"]
     assert got["omega"] == want["omega"] and got["alpha"] == str(want["alpha"])
     assert main([*base, "--alpha", "linear:0.5:0.1:2", "--omega", "0"]) == 0
     got = json.loads(capsys.readouterr().out)["settings"]
     assert got["alpha"] == "linear:0.5:0.1:2" and got["omega"] == 0
-    assert got["epsilon"] == str(want["epsilon"])
+    assert got["temperature"] == str(want["temperature"])
     assert main([*base, "--preset", "none"]) == 0
     assert json.loads(capsys.readouterr().out)["settings"]["omega"] is None
     bad = tmp_path / "bad.json"
