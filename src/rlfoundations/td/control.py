@@ -211,7 +211,8 @@ class _Control:
         self.Q2 = self.Q.copy() if s.algo == "double-q" else None
         self.visits = np.zeros((N, S, A), dtype=np.int64) if s.omega else None
         """N(s,a) of alpha / N(s,a)^omega: the updates of Q(s,a) so far (of Q1 for double-q)."""
-        self.visits2 = self.visits.copy() if s.omega and self.Q2 is not None else None
+        self.visits2 = np.zeros_like(self.visits) if self.visits is not None and \
+            self.Q2 is not None else None
         """double-q: the updates of Q2(s,a), Q2's own count."""
         self.runs = np.arange(N)
         self.episode = np.zeros(N, dtype=np.int64)
