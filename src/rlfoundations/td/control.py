@@ -323,7 +323,8 @@ class _Control:
             self.returns[runs, k] = self.G[runs]
             self.lengths[runs, k] = self.sampler.steps[runs]
             table = self._table()[runs] / (2 if self.Q2 is not None else 1)
-            diff = np.where(self.measured, np.abs(table - self.Q_star), 0.0)
+            with np.errstate(invalid="ignore"):  # -inf - -inf where no action is: masked
+                diff = np.where(self.measured, np.abs(table - self.Q_star), 0.0)
             self.q_error[runs, k] = diff.reshape(len(runs), -1).max(1)
             self.episode[runs] += 1
             self._evaluate(runs)
