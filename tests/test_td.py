@@ -174,6 +174,7 @@ def test_example_6_6_cliff_walking_sarsa_safe_q_learning_optimal():
     assert np.nanmedian(safe) <= -15.0  # a longer, safer path
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # its masked actions: no warning printed
 def test_figure_6_5_maximization_bias_q_learning_prefers_left_double_q_does_not():
     """From A, left leads to B, whose ten actions pay N(-0.1, 1): left is worse, and the
     epsilon-greedy optimum takes it 5% of the time. Q-learning's max over noisy estimates
