@@ -227,7 +227,7 @@ def _throughput(system, algo, env_id, seed, steps, sbx_python=None):
         if sbx_python is None:
             raise SystemExit("the sbx system needs --sbx-python PATH (a Python with sbx-rl)")
         return lambda: sbx_throughput(sbx_python, algo, env_id, seed, steps)
-    threads = 1 if system == "ours-1t" else "auto"
+    threads = {"ours-1t": 1, "ours-2t": 2}.get(system, "auto")
     return lambda: ours_throughput(algo, env_id, seed, steps, threads)
 
 
@@ -313,7 +313,8 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=None)
     parser.add_argument("--learning-steps", type=int, default=20_000)
     parser.add_argument("--systems", nargs="+", default=["ours", "ours-1t", "sb3"],
-                        help="ours (its preset), ours-1t (one torch thread; throughput), sb3 "
+                        help="ours (its preset), ours-1t / ours-2t (one / two torch threads; "
+                             "throughput), sb3 "
                              "(the Zoo's settings), sb3-ours (SB3 with our preset's; solve), "
                              "sbx (SBX, JAX; throughput; needs --sbx-python)")
     parser.add_argument("--sbx-python", default=None,

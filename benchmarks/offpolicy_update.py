@@ -23,12 +23,17 @@ The floor: the step's matmul FLOPs (``step_flops``, counted from the shapes) at 
 this machine reaches on a 256-row product of the first hidden width at the row's thread
 count (measured in the same run, ``matmul_gflops``); "of floor" is the floor over the fast
 step's time.
+
+The allocator: as the trainer does, glibc's malloc keeps the blocks a step frees
+(``rlfoundations.memory.keep_freed_memory``; ``--default-allocator`` leaves it as it is);
+the last column counts the fast step's minor page faults, each a page mapped afresh.
 """
 
 from __future__ import annotations
 
 import argparse
 import random
+import resource
 import statistics
 import time
 
@@ -36,6 +41,8 @@ import _path  # noqa: F401  (this folder last on sys.path: it would shadow mujoc
 import gymnasium as gym
 import numpy as np
 import torch
+
+from rlfoundations.memory import keep_freed_memory
 
 OBS, ACT, BATCH = 17, 6, 256
 HIDDEN = {"sac": (256, 256), "td3": (400, 300)}
@@ -129,6 +136,11 @@ def step_flops(algo: str, policy_delay: int = 2) -> float:
     return 2 * b * sa + 2 * k * b * sc + critics + actor / policy_delay
 
 
+def minor_faults() -> int:
+    """This process's minor page faults so far (each a fresh page the allocator mapped)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 def matmul_gflops(width: int, repeats: int = 200) -> float:
     """GFLOPS of (BATCH, width) @ (width, width) at torch's current thread count (best of 5)."""
     a, w = torch.randn(BATCH, width), torch.randn(width, width)
@@ -149,14 +161,21 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--systems", nargs="+",
                         default=["sb3", "reference", "batched", "fast"])
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's malloc thresholds as they are (the trainer sets "
+                             "them: rlfoundations.memory.keep_freed_memory)")
     args = parser.parse_args()
     print(f"torch {torch.__version__}; batch {BATCH}; HalfCheetah shapes ({OBS} obs, {ACT} "
           f"actions); {args.steps} steps x {args.repeats} repeats; ms per gradient step "
           "(median; CPU time at 1 thread, wall at 2)")
+    if not args.default_allocator:
+        keep_freed_memory()  # as the trainer does
+    ratios_of = [s for s in args.systems if s != "sb3"] if "sb3" in args.systems else []
     print("\n| algo | threads | " + " | ".join(args.systems) + " | "
-          + " | ".join(f"SB3 / {s}" for s in args.systems if s != "sb3")
-          + " | GFLOP a step | GFLOPS (256 rows) | floor ms | fast: of floor |")
-    print("|---|---:|" + "---:|" * (2 * len(args.systems) - ("sb3" in args.systems) + 4))
+          + "".join(f"SB3 / {s} | " for s in ratios_of)
+          + "GFLOP a step | GFLOPS (256 rows) | floor ms | fast: of floor | page faults a "
+          "step |")
+    print("|---|---:|" + "---:|" * (len(args.systems) + len(ratios_of) + 5))
     for algo in args.algos:
         runs = {name: (sb3(algo) if name == "sb3" else ours(algo, name))
                 for name in args.systems}
@@ -166,13 +185,15 @@ def main() -> None:
                 run(10)  # warm-up (the thread pool, the allocator)
             clock = time.thread_time if threads == 1 else time.perf_counter
             times: dict[str, list[float]] = {name: [] for name in runs}
+            faults = 0
             for _ in range(args.repeats):
                 order = list(runs)
                 random.shuffle(order)
                 for name in order:
-                    t0 = clock()
+                    f0, t0 = minor_faults(), clock()
                     runs[name](args.steps)
                     times[name].append((clock() - t0) / args.steps * 1e3)
+                    faults += minor_faults() - f0 if name == "fast" else 0
             med = {name: statistics.median(ts) for name, ts in times.items()}
             cells = [f"{med[n]:.2f}" for n in runs]
             ratios = ([f"{med['sb3'] / med[n]:.2f}x" for n in runs if n != "sb3"]
@@ -180,8 +201,10 @@ def main() -> None:
             flops, rate = step_flops(algo), matmul_gflops(HIDDEN[algo][0])
             floor = flops / rate / 1e6  # ms
             share = f"{floor / med['fast']:.0%}" if "fast" in med else ""
+            per_step = f"{faults / (args.repeats * args.steps):.1f}" if "fast" in med else ""
             print(f"| {algo} | {threads} | " + " | ".join(cells + ratios)
-                  + f" | {flops / 1e9:.3f} | {rate:.0f} | {floor:.2f} | {share} |", flush=True)
+                  + f" | {flops / 1e9:.3f} | {rate:.0f} | {floor:.2f} | {share} | {per_step} |",
+                  flush=True)
     torch.set_num_threads(1)
 
 

@@ -202,3 +202,34 @@ def check_training(settings: Any, observation_space: Any, action_space: Any,
     check_fits(f"settings: this run ({shown or 'networks and buffers'})", total,
                "make hidden, vf_hidden, n_steps, num_envs, episodes_per_update or "
                "eval_episodes smaller")
+
+
+# glibc's mallopt parameters (malloc.h) and the values a training process sets
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+KEEP_BELOW = 32 * 2**20  # the largest threshold mallopt accepts on 64-bit Linux
+TRIM_ABOVE = 64 * 2**20
+
+
+def keep_freed_memory() -> bool:
+    """Make this process's allocator keep the memory it frees for the next allocation, not
+    give it back to the kernel; whether it could (glibc's ``mallopt``; elsewhere False and
+    nothing changes).
+
+    Why: a gradient step allocates its activations (a 256-row batch through two 256-wide
+    critics: 512 KiB a tensor) and frees them, thousands of times a minute. glibc's default
+    threshold for handing such blocks to ``mmap`` moves with what was freed before, and the
+    top of a heap above its trim threshold goes back to the kernel: with torch at two
+    threads it falls into a state where each step maps fresh pages, hundreds of page faults
+    a step, and the same step takes about a tenth longer (``benchmarks/offpolicy_update.py``
+    counts them). Fixed thresholds (blocks under ``KEEP_BELOW`` from the heap, heaps
+    trimmed only above ``TRIM_ABOVE``) keep the pages mapped; the cost is a process that
+    holds up to ``TRIM_ABOVE`` more than it uses. The trainer sets it when a run starts."""
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, Windows): nothing to set
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(M_MMAP_THRESHOLD, KEEP_BELOW)) and bool(
+        mallopt(M_TRIM_THRESHOLD, TRIM_ABOVE))

@@ -51,7 +51,7 @@ from rlfoundations.checkpoint import CHECKPOINT_FILE, RunRecord, Stateful
 from rlfoundations.envs import allow_import as allow_env_imports
 from rlfoundations.envs import check_env_id, check_trusted_env_id, make_env
 from rlfoundations.evaluate import Evaluator
-from rlfoundations.memory import check_training
+from rlfoundations.memory import check_training, keep_freed_memory
 from rlfoundations.rollout import Batch, Collector
 from rlfoundations.runs import (
     MODEL_FILE,
@@ -368,6 +368,7 @@ class Trainer:
         if self._started:
             raise RuntimeError("a Trainer runs once: make a new one (or resume its run)")
         self._started = True
+        keep_freed_memory()  # no page faults from the steps' allocations (memory.py says why)
         with _CtrlC() as ctrl_c:
             with self._torch_globals():
                 interrupted = self._train_and_close(ctrl_c)

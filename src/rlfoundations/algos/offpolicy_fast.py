@@ -9,9 +9,8 @@ moments, on every network shape the shipped presets build), arranged for the CPU
   algorithm builds its networks, on either path), with a flat gradient buffer beside it, so
   Adam is one fused kernel per optimizer (``ppo_fast.adam_step``), clipping one norm, and a
   target's Polyak step one ``lerp_``: theta' <- theta' + tau (theta - theta');
-- the K critics are stacked (``TwinQ``'s (K, in, out) weights), each layer K products
-  into one (K, B, out) tensor (``stacked_mm``: at these shapes K ``addmm`` beat one
-  ``baddbmm``):
+- the K critics are stacked (``TwinQ``'s (K, in, out) weights), each layer one batched
+  product into one (K, B, out) tensor (``stacked_mm``):
 
       x = [s, a],   h_0 = x,   h_l = act(h_{l-1} W_l + b_l),   Q_k = h_L W_{L+1} + b_{L+1}
 
@@ -186,9 +185,12 @@ def weight_grad(out: torch.Tensor, h: torch.Tensor, dh: torch.Tensor) -> None:
     an observation's 11) this build splits the sum over the minibatch between two threads,
     and the thread count would change the numbers (a test checks it does not); a square one
     is written straight into whichever orientation is contiguous (no copy)."""
-    if out.dim() == 3:  # stacked: one product per critic (see ``stacked_mm``)
-        for j in range(out.shape[0]):
-            weight_grad(out[j], h[j], dh[j])
+    if out.dim() == 3:  # stacked: one batched product, or one per critic (``stacked_mm``)
+        if min(out.shape[1:]) > 1 and out.is_contiguous():
+            torch.bmm(h.mT, dh, out=out)
+        else:
+            for j in range(out.shape[0]):
+                weight_grad(out[j], h[j], dh[j])
         return
     rows, cols = out.shape[-2], out.shape[-1]
     if rows > cols or (rows == cols and out.is_contiguous()):
@@ -235,9 +237,16 @@ class Mlp:
 
 def stacked_mm(a: torch.Tensor, b: torch.Tensor,
                bias: torch.Tensor | None = None) -> torch.Tensor:
-    """a (K, B, n) @ b (K, n, m) (+ bias (K, 1, m)): (K, B, m), as K two-dimensional products
-    written into one tensor; on this CPU build one ``bmm``/``baddbmm`` of two is slower than
-    two ``mm``/``addmm`` at the critics' shapes (``benchmarks/offpolicy_update.py``)."""
+    """a (K, B, n) @ b (K, n, m) (+ bias (K, 1, m)): (K, B, m), one batched product
+    (``bmm``/``baddbmm``; at two threads each critic's product runs on a thread of its own,
+    the same bytes as at one). Where a width is 1, a critic's output layer, this build's
+    batched kernel is several times slower: n = 1 is an outer product, one broadcast
+    multiply (the same numbers: no sum), and m = 1 is K ``mm``/``addmm``
+    (``benchmarks/offpolicy_update.py`` times the step)."""
+    if a.shape[2] == 1 and bias is None:
+        return torch.mul(a, b)
+    if b.shape[2] > 1:
+        return torch.bmm(a, b) if bias is None else torch.baddbmm(bias, a, b)
     out = torch.empty(b.shape[0], a.shape[1], b.shape[2])
     for j in range(b.shape[0]):
         if bias is None:
