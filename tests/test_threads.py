@@ -64,8 +64,9 @@ def test_counts_within_the_margin_do_not_flip_flop():
     chooser = ThreadChooser(AUTO, probes=3, cores=2)
 
     def timed(one: float, two: float) -> int:
-        chooser.times[1].extend([one] * 3)
-        chooser.times[2].extend([two] * 3)
+        for n, seconds in ((1, one), (2, two)):
+            chooser.times[n].clear()
+            chooser.times[n].extend([seconds] * 3)
         return chooser._faster()
 
     assert timed(1.0, 0.9) == 2
@@ -73,6 +74,18 @@ def test_counts_within_the_margin_do_not_flip_flop():
     assert timed(0.94, 1.0) == 1  # 6% faster: taken
     assert timed(1.0, 0.97) == 1  # and now two threads must beat it by 5% in turn
     assert timed(1.0, 0.9) == 2
+
+
+def test_two_slow_updates_in_a_row_do_not_switch_the_count():
+    """The count in use is judged over its last 15 updates, the probed one over its 3: a
+    shared machine's passing slowness does not switch, a lasting one does."""
+    chooser = ThreadChooser(AUTO, probes=3, cores=2)
+    chooser._current = 2
+    chooser.times[2].extend([0.6] * 13 + [1.5, 1.5])  # two threads; two slow updates last
+    chooser.times[1].extend([1.0] * 3)  # the probe of one thread
+    assert chooser._faster() == 2
+    chooser.times[2].extend([1.5] * 6)  # slow for most of the window now
+    assert chooser._faster() == 1
 
 
 def test_two_threads_are_offered_only_where_they_give_the_same_numbers(monkeypatch):

@@ -8,7 +8,11 @@ machine runs, and that changes during a run, so with ``torch_threads="auto"`` th
 measures: it alternates 1 and 2 threads over the first updates, keeps the faster by the
 median time, and every ``probe_every`` updates times the other again for ``probes``
 updates. It switches only when the other count is faster by more than ``margin`` (5%):
-two counts whose times are within noise of each other do not flip-flop.
+two counts whose times are within noise of each other do not flip-flop. The count in use
+is judged by the median of its last ``window`` updates (15), the probed one by its
+``probes`` (3): two slow updates in a row, as a shared machine's other jobs make now and
+then (and make more often at two threads, which wait for the slower core), do not switch
+a SAC run to its slower count for the hundreds of updates until the next probe.
 
 The count must change the speed only. With this torch build one and two threads give the
 same numbers bit for bit (the matmuls are split between the threads by rows and batch
@@ -81,7 +85,8 @@ class ThreadChooser:
     """The thread count for each update (``with chooser.update(): ...``)."""
 
     def __init__(self, torch_threads: int | Literal["auto"], probes: int = 3,
-                 probe_every: int = 200, margin: float = 0.05, cores: int | None = None):
+                 probe_every: int = 200, margin: float = 0.05, cores: int | None = None,
+                 window: int = 15):
         if cores is None:
             cores = os.cpu_count() or 1
         self.note = ""
@@ -97,7 +102,8 @@ class ThreadChooser:
         self.between_updates = self.options[0]
         """The count outside updates: collection and evaluation."""
         self.probes, self.probe_every, self.margin = probes, probe_every, margin
-        self.times: dict[int, deque[float]] = {n: deque(maxlen=probes) for n in self.options}
+        self.times: dict[int, deque[float]] = {n: deque(maxlen=max(window, probes))
+                                               for n in self.options}
         self._chosen = 0
         self._interval = probe_every  # choices until the next probe (doubles, see _next)
         self._probed_for: int | None = None  # the choice when the last probe began
