@@ -11,6 +11,8 @@ estimate and what is available in it) what cannot fit.
     available_bytes()            what this process can still take (None: unknown)
     training_bytes(...)          a training run's networks, rollout and evaluation buffers
     check_training(...)          check_fits on training_bytes, the parts named
+    keep_freed_memory()          glibc's malloc keeps freed blocks (no page faults a step);
+                                 the trainer calls it when a run starts
 
 Torch-free and numpy-free (the tabular CLI uses it too). The estimates are lower bounds of
 the real use (Python objects, the envs themselves and allocator slack are not counted), so
