@@ -185,7 +185,8 @@ def weight_grad(out: torch.Tensor, h: torch.Tensor, dh: torch.Tensor) -> None:
     an observation's 11) this build splits the sum over the minibatch between two threads,
     and the thread count would change the numbers (a test checks it does not); a square one
     is written straight into whichever orientation is contiguous (no copy)."""
-    if out.dim() == 3:  # stacked: one batched product, or one per critic (``stacked_mm``)
+    if out.dim() == 3:  # stacked: one batched product (its threads split the critics, not
+        # the sum), or one per critic where a width is 1 (``stacked_mm``)
         if min(out.shape[1:]) > 1 and out.is_contiguous():
             torch.bmm(h.mT, dh, out=out)
         else:
