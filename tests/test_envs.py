@@ -60,6 +60,29 @@ def test_mujoco_env_loads_and_steps():
     envs.close()
 
 
+def test_mujoco_asset_deprecation_is_dropped_and_other_warnings_printed(tmp_path, monkeypatch,
+                                                                       capfd):
+    # MuJoCo 4.2 warns about HalfCheetah's settotalmass at every make, and appends it to
+    # MUJOCO_LOG.TXT in the working directory; a warning about the simulation still shows.
+    mujoco = pytest.importorskip("mujoco")
+    monkeypatch.chdir(tmp_path)
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(None)  # as in a fresh process
+    try:
+        envs = make_env("HalfCheetah-v5", 1)
+        assert envs.envs[0].unwrapped.model.body_mass.sum() == pytest.approx(14.0)  # applied
+        data = envs.envs[0].unwrapped.data
+        data.qvel[:] = np.nan
+        mujoco.mj_step(envs.envs[0].unwrapped.model, data)
+        envs.close()
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    err = capfd.readouterr().err
+    assert "settotalmass" not in err
+    assert "WARNING: Nan, Inf or huge value" in err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
 def test_missing_mujoco_is_a_one_line_error(monkeypatch):
     import sys
 

@@ -10,7 +10,13 @@ from pathlib import Path
 import numpy as np
 
 from rlfoundations.envs import allow_import as allow
-from rlfoundations.envs import check_trusted_env_id, make_env, needs_mujoco, prepare_rendering
+from rlfoundations.envs import (
+    check_trusted_env_id,
+    make_env,
+    needs_mujoco,
+    prepare_rendering,
+    quiet_asset_warnings,
+)
 from rlfoundations.nn import Policy, make_actor
 from rlfoundations.rollout import Collector
 from rlfoundations.runs import atomic_write
@@ -102,6 +108,8 @@ def render_env(env_id: str, size: tuple[int, int] | None = None):
     if not needs_mujoco(env_id):
         return gym.make(env_id, render_mode="rgb_array")
     import mujoco
+
+    quiet_asset_warnings()
 
     width, height = size or (480, 480)
 

@@ -24,6 +24,7 @@ marks such steps invalid (``rlfoundations.rollout``).
 from __future__ import annotations
 
 import os
+import sys
 
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -42,6 +43,31 @@ def needs_mujoco(spec: gym.envs.registration.EnvSpec | str) -> bool:
     entry = spec.entry_point if isinstance(spec.entry_point, str) else getattr(
         spec.entry_point, "__module__", "")
     return entry.startswith("gymnasium.envs.mujoco")
+
+
+MUJOCO_ASSET_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+"""Beginnings of MuJoCo warnings about Gymnasium's own model files, which a user can do
+nothing about: from MuJoCo 4.2 HalfCheetah's ``settotalmass`` is deprecated (still applied:
+the cheetah weighs 14 kg) and MuJoCo says so at every ``gym.make``, on the terminal and
+appended to MUJOCO_LOG.TXT in the working directory."""
+
+
+def quiet_asset_warnings() -> None:
+    """Drop ``MUJOCO_ASSET_WARNINGS``; MuJoCo's other warnings still go to stderr, as its own
+    handler prints them (but not into MUJOCO_LOG.TXT). A handler that someone else installed
+    stays. Call it before making a MuJoCo env (``make_env`` and
+    ``rlfoundations.evaluate.render_env`` do)."""
+    import mujoco
+
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_mujoco_warning)
+
+
+def _mujoco_warning(message: str) -> None:
+    # Printed, not raised as a Python warning: it is called from inside MuJoCo's C code,
+    # where an exception (warnings turned into errors) could not unwind.
+    if not message.startswith(MUJOCO_ASSET_WARNINGS):
+        print(f"WARNING: {message}", file=sys.stderr)
 
 
 def prepare_rendering(env_id: str) -> None:
@@ -206,6 +232,8 @@ def _build(env_id: str, spec, num_envs: int, native: bool | None, lean: bool,
         elif native and env_id not in OWN_NATIVE:
             raise ValueError(f"{env_id} has no native batched implementation")
     if envs is None:
+        if needs_mujoco(spec):
+            quiet_asset_warnings()
         if lean and needs_mujoco(spec) and not forced():
             from rlfoundations.envs.lean import lean_spec
 
