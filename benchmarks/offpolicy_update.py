@@ -1,7 +1,9 @@
 """One SAC or TD3 gradient step at the RL Zoo's HalfCheetah shapes, side by side.
 
     python benchmarks/offpolicy_update.py [--algos sac td3] [--threads 1 2] [--repeats 7]
-                                          [--steps 100] [--no-sb3]
+                                          [--steps 100]
+                                          [--systems sb3 reference batched fast]
+                                          [--default-allocator]
 
 The Zoo's settings: batch 256, one gradient step per env step, SAC 256-256 (actor and two
 critics), TD3 400-300, HalfCheetah-v5's shapes (17 observations, 6 actions). A replay buffer
