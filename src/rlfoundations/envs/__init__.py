@@ -234,10 +234,10 @@ def _build(env_id: str, spec, num_envs: int, native: bool | None, lean: bool,
     if envs is None:
         if needs_mujoco(spec):
             quiet_asset_warnings()
-        if lean and needs_mujoco(spec) and not forced():
-            from rlfoundations.envs.lean import lean_spec
+            if lean and not forced():
+                from rlfoundations.envs.lean import lean_spec
 
-            spec = lean_spec(spec) or spec
+                spec = lean_spec(spec) or spec
 
         def thunk():
             env = gym.make(spec, disable_env_checker=True, **kwargs)
