@@ -60,8 +60,21 @@ def test_mujoco_env_loads_and_steps():
     envs.close()
 
 
-def test_mujoco_asset_deprecation_is_dropped_and_other_warnings_printed(tmp_path, monkeypatch,
-                                                                       capfd):
+def _training_env(env_id):
+    envs = make_env(env_id, 1)
+    return envs.envs[0], envs
+
+
+def _render_env(env_id):
+    from rlfoundations.evaluate import render_env
+
+    env = render_env(env_id, (64, 64))  # no frame is rendered: cheap
+    return env, env
+
+
+@pytest.mark.parametrize("factory", [_training_env, _render_env], ids=["make_env", "render_env"])
+def test_mujoco_asset_deprecation_is_dropped_and_other_warnings_printed(factory, tmp_path,
+                                                                       monkeypatch, capfd):
     # MuJoCo 4.2 warns about HalfCheetah's settotalmass at every make, and appends it to
     # MUJOCO_LOG.TXT in the working directory; a warning about the simulation still shows.
     mujoco = pytest.importorskip("mujoco")
@@ -69,12 +82,12 @@ def test_mujoco_asset_deprecation_is_dropped_and_other_warnings_printed(tmp_path
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(None)  # as in a fresh process
     try:
-        envs = make_env("HalfCheetah-v5", 1)
-        assert envs.envs[0].unwrapped.model.body_mass.sum() == pytest.approx(14.0)  # applied
-        data = envs.envs[0].unwrapped.data
+        env, owner = factory("HalfCheetah-v5")
+        assert env.unwrapped.model.body_mass.sum() == pytest.approx(14.0)  # applied
+        data = env.unwrapped.data
         data.qvel[:] = np.nan
-        mujoco.mj_step(envs.envs[0].unwrapped.model, data)
-        envs.close()
+        mujoco.mj_step(env.unwrapped.model, data)
+        owner.close()
     finally:
         mujoco.set_mju_user_warning(previous)
     err = capfd.readouterr().err
