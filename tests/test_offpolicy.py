@@ -421,12 +421,14 @@ def test_the_buffer_keeps_raw_observations_and_samples_them_normalized():
 
 def test_weight_gradients_are_the_same_bit_for_bit_at_one_and_two_threads():
     """``weight_grad`` at the narrow layers of the presets (11 or 17 observations in, 6
-    actions out, a critic's 1), in an MLP's (out, in) layout and the stacked critics'
-    (K, in, out): the same bytes at one and two threads (where dh^T h would differ)."""
+    actions out, a critic's 1) and the wide ones (TD3's 400 by 300, SAC's 256 by 256), in an
+    MLP's (out, in) layout and the stacked critics' (K, in, out): the same bytes at one and
+    two threads (where dh^T h would differ)."""
     g = torch.Generator().manual_seed(0)
     before = torch.get_num_threads()
     cases = []
-    for n_in, n_out in ((11, 256), (17, 400), (256, 6), (300, 6), (256, 12), (300, 1)):
+    for n_in, n_out in ((11, 256), (17, 400), (256, 6), (300, 6), (256, 12), (300, 1),
+                        (400, 300), (256, 256)):
         h, dh = torch.randn(256, n_in, generator=g), torch.randn(256, n_out, generator=g)
         cases.append((torch.empty(n_out, n_in).t(), h, dh))  # an nn.Linear's gradient
         cases.append((torch.empty(2, n_in, n_out), h.expand(2, -1, -1), torch.stack([dh, -dh])))

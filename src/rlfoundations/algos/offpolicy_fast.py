@@ -179,12 +179,18 @@ def polyak_flat(target: torch.Tensor, source: torch.Tensor, tau: float) -> None:
         target.lerp_(source, tau)
 
 
+WIDE = 64
+"""Widths from which a weight gradient's product is formed in either orientation with the
+same bytes at one and two threads (the threads split its rows or columns, not its sum)."""
+
+
 def weight_grad(out: torch.Tensor, h: torch.Tensor, dh: torch.Tensor) -> None:
     """dW = h^T dh into ``out``, a (in, out) view (or (K, in, out) stacked), the product
     formed with the wider of (in, out) as its rows: where they are few (an action head's 6,
     an observation's 11) this build splits the sum over the minibatch between two threads,
-    and the thread count would change the numbers (a test checks it does not); a square one
-    is written straight into whichever orientation is contiguous (no copy)."""
+    and the thread count would change the numbers (a test checks it does not); where both
+    are wide (``WIDE``: TD3's 400 by 300) it is written straight into whichever orientation
+    is contiguous (a transposing copy of the gradient costs more than the choice saves)."""
     if out.dim() == 3:  # stacked: one batched product (its threads split the critics, not
         # the sum), or one per critic where a width is 1 (``stacked_mm``)
         if min(out.shape[1:]) > 1 and out.is_contiguous():
@@ -194,7 +200,8 @@ def weight_grad(out: torch.Tensor, h: torch.Tensor, dh: torch.Tensor) -> None:
                 weight_grad(out[j], h[j], dh[j])
         return
     rows, cols = out.shape[-2], out.shape[-1]
-    if rows > cols or (rows == cols and out.is_contiguous()):
+    either = rows == cols or min(rows, cols) >= WIDE  # then: the contiguous orientation
+    if out.is_contiguous() if either else rows > cols:
         a, b, target = h.mT, dh, out
     else:
         a, b, target = dh.mT, h, out.mT
